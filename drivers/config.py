@@ -1,0 +1,490 @@
+"""The typed scenario: every setting of a run, loaded from TOML into frozen dataclasses.
+
+Frames and units. The lab frame has its origin at the isocentre, x along the central
+ray from the source to the detector, z up; lengths are in m, angles in the config in deg
+(converted to rad by the code that uses them), times in s.
+
+Layering: file, then ``--set key=value`` overrides (dotted keys, TOML values). Every
+problem (unknown key, wrong type, out of range, impossible geometry) is collected and
+reported at once in one ``ConfigError`` naming key, value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+
+class ConfigError(ValueError):
+    """One or more problems in a scenario; ``problems`` lists them, one line each."""
+
+    def __init__(self, problems: list[str], source: str = "config"):
+        self.problems = problems
+        lines = "\n".join(f"  - {p}" for p in problems)
+        super().__init__(f"{source}: {len(problems)} problem(s):\n{lines}")
+
+
+def _f(default: Any, unit: str, doc: str, lo: Optional[float] = None, hi: Optional[float] = None,
+       lo_open: bool = False, choices: Optional[tuple] = None, length: Optional[int] = None) -> Any:
+    """A config field with its unit, meaning and allowed range (closed unless lo_open)."""
+    meta = {"unit": unit, "doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices,
+            "length": length}
+    if isinstance(default, (list, tuple)):
+        return field(default=tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class LabConfig:
+    source_to_isocentre_m: float = _f(1.36, "m", "X-ray source focal spot to isocentre", 0.1, 10.0)
+    isocentre_to_detector_m: float = _f(0.79, "m", "isocentre to detector surface", 0.05, 10.0)
+    detector_cols: int = _f(2880, "px", "detector columns (unbinned)", 1, 20000)
+    detector_rows: int = _f(2880, "px", "detector rows (unbinned)", 1, 20000)
+    detector_pixel_pitch_m: float = _f(150e-6, "m", "detector pixel pitch (unbinned)", 1e-6, 0.01)
+    detector_housing_depth_m: float = _f(0.06, "m", "detector housing thickness along the beam", 0.005, 0.5)
+    detector_housing_margin_m: float = _f(0.03, "m", "housing border around the active area", 0.0, 0.5)
+    source_housing_size_m: tuple[float, ...] = _f((0.30, 0.20, 0.25), "m",
+        "source housing box (x along beam, y, z); its beam-side face is 0.05 m behind the focal spot",
+        0.01, 3.0, length=3)
+    table_size_m: tuple[float, ...] = _f((1.2, 1.2, 0.05), "m", "optical table top (x, y, thickness)",
+                                         0.01, 10.0, length=3)
+    table_centre_xy_m: tuple[float, ...] = _f((0.0, -0.35), "m", "table centre in the lab frame (x, y)",
+                                              -10.0, 10.0, length=2)
+    table_top_z_m: float = _f(-0.40, "m", "height of the table surface (the isocentre is z=0)", -3.0, 0.0)
+    hutch_size_m: tuple[float, ...] = _f((2.9, 1.6, 2.0), "m", "inner size of the hutch (x, y, z)",
+                                         0.5, 20.0, length=3)
+    hutch_centre_xy_m: tuple[float, ...] = _f((-0.25, -0.2), "m", "hutch centre in the lab frame (x, y)",
+                                              -10.0, 10.0, length=2)
+    hutch_floor_z_m: float = _f(-1.2, "m", "hutch floor height", -5.0, 0.0)
+    wall_thickness_m: float = _f(0.05, "m", "hutch wall thickness", 0.005, 1.0)
+    robot_base_xyz_m: tuple[float, ...] = _f((0.0, -0.55, -0.40), "m",
+        "robot base (link0 origin) in the lab frame; must stand on the table", -5.0, 5.0, length=3)
+    robot_base_yaw_deg: float = _f(90.0, "deg", "robot base rotation about z (0: arm x along lab x)",
+                                   -180.0, 180.0)
+
+
+@dataclass(frozen=True)
+class HolderConfig:
+    gripper: str = _f("straight", "", "gripper part shape: straight, or curved (an L with a 90 deg bend)",
+                      choices=("straight", "curved"))
+    gripper_length_m: float = _f(0.070, "m", "straight part length (straight gripper)", 0.0, 0.5, lo_open=True)
+    curved_leg1_m: float = _f(0.050, "m", "curved gripper: leg along the flange axis", 0.0, 0.5, lo_open=True)
+    curved_leg2_m: float = _f(0.070, "m", "curved gripper: leg after the 90 deg bend", 0.0, 0.5, lo_open=True)
+    gripper_diameter_m: float = _f(0.030, "m", "gripper part diameter", 0.005, 0.2)
+    cylinder_height_m: float = _f(0.118, "m", "POM cylinder height", 0.01, 0.5)
+    cylinder_inner_diameter_m: float = _f(0.050, "m", "POM cylinder bore", 0.005, 0.3)
+    cylinder_outer_diameter_m: float = _f(0.090, "m", "POM cylinder outer diameter", 0.01, 0.4)
+    helix_radius_m: float = _f(0.0425, "m", "radius of the helix of sphere centres", 0.001, 0.2)
+    helix_rate_rad_per_m: float = _f(151.991, "rad/m", "helix angle per unit height (w)", 0.0, 1e4)
+    helix_phase_rad: float = _f(-1.166393, "rad", "helix angle at height 0 (phi)", -math.pi, math.pi)
+    helix_z_start_m: float = _f(0.005, "m", "height of the first sphere above the cylinder bottom", 0.0, 0.5)
+    helix_z_end_m: float = _f(0.096639, "m", "height of the last sphere above the cylinder bottom", 0.0, 0.5)
+    sphere_count: int = _f(50, "", "aluminium spheres on the helix", 3, 500)
+    sphere_diameter_m: float = _f(0.002, "m", "aluminium sphere diameter", 1e-4, 0.02)
+    mass_kg: float = _f(0.35, "kg", "holder mass with sample (payload)", 0.0, 3.0)
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    kind: str = _f("brick", "", "sample shape on the mounting plate (brick: a box)", choices=("brick",))
+    size_m: tuple[float, ...] = _f((0.031, 0.021, 0.031), "m", "sample box (x, y, height)", 0.001, 0.3, length=3)
+    plate_height_m: float = _f(0.045, "m", "mounting plate top above the cylinder bottom", 0.0, 0.5)
+    plate_thickness_m: float = _f(0.003, "m", "mounting plate thickness", 0.0005, 0.05)
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    model: str = _f("panda", "", "arm model: official limits of the Panda (FER) or FR3", choices=("panda", "fr3"))
+    home_deg: tuple[float, ...] = _f((0.0, -45.0, 0.0, -135.0, 0.0, 90.0, 45.0), "deg",
+                                     "home (start) joint configuration J1..J7", -360.0, 360.0, length=7)
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    arm: str = _f("sim", "", "arm driver by name: sim (in-process emulated box) or franka (pylibfranka)",
+                  choices=None)
+    host: str = _f("127.0.0.1", "", "controller box address (franka driver)")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    gui: bool = _f(False, "", "open the pybullet GUI instead of DIRECT")
+
+
+@dataclass(frozen=True)
+class BoxConfig:
+    self_collision_check: bool = _f(True, "", "check self-collision on the box's internal model")
+    contact_check: bool = _f(True, "", "estimate external torques from lab contacts and raise reflexes")
+    self_collision_margin_m: float = _f(0.01, "m", "inflation of the box's internal link capsules", 0.0, 0.2)
+    self_collision_lookahead_s: float = _f(0.005, "s",
+        "horizon of the constant-acceleration extrapolation the self-collision check looks at", 0.0, 0.1)
+    limit_tolerance: float = _f(1e-6, "", "relative tolerance on velocity/acceleration/jerk limits", 0.0, 0.1)
+    start_pose_tolerance_rad: float = _f(1e-4, "rad",
+        "largest allowed difference between the first command and the measured position", 0.0, 0.1)
+    bridge_cycles: int = _f(20, "cycles",
+        "ASSUMPTION: consecutive missing commands bridged by constant-acceleration extrapolation "
+        "before communication_constraints_violation", 0, 1000)
+    min_success_rate: float = _f(0.0, "",
+        "ASSUMPTION: reflex when control_command_success_rate over 100 cycles falls below this", 0.0, 1.0)
+    contact_stiffness_n_per_m: float = _f(20000.0, "N/m", "contact stiffness: force per m of penetration",
+                                          1.0, 1e8)
+    torque_noise_nm: float = _f(0.0, "Nm", "std of the noise on the external torque estimate", 0.0, 10.0)
+    lower_torque_nm: tuple[float, ...] = _f((20, 20, 18, 18, 16, 14, 12), "Nm",
+                                            "contact-flag torque thresholds J1..J7", 0.0, 1000.0, True, length=7)
+    upper_torque_nm: tuple[float, ...] = _f((20, 20, 18, 18, 16, 14, 12), "Nm",
+                                            "reflex torque thresholds J1..J7", 0.0, 1000.0, True, length=7)
+    lower_force: tuple[float, ...] = _f((20, 20, 20, 25, 25, 25), "N, Nm",
+                                        "contact-flag Cartesian thresholds (x y z rx ry rz)", 0.0, 1e4, True, length=6)
+    upper_force: tuple[float, ...] = _f((20, 20, 20, 25, 25, 25), "N, Nm",
+                                        "reflex Cartesian thresholds (x y z rx ry rz)", 0.0, 1e4, True, length=6)
+    recovery_max_offset_rad: float = _f(0.01, "rad",
+        "largest joint displacement automatic error recovery makes", 0.0, 0.2)
+    recovery_duration_s: float = _f(0.5, "s", "duration of the recovery motion", 0.01, 10.0)
+    log_tail_cycles: int = _f(50, "cycles", "cycles of state attached to a motion error", 1, 10000)
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """One scheduled fault. Trigger: ``at_s`` (box time) or ``motion`` + ``after_s``."""
+
+    kind: str = _f("reflex", "", "reflex, lost_commands, joint_offset, external_force or user_stop",
+                   choices=("reflex", "lost_commands", "joint_offset", "external_force", "user_stop"))
+    at_s: float = _f(-1.0, "s", "box time of the fault (-1: use motion/after_s)", -1.0, 1e7)
+    motion: int = _f(-1, "", "0-based index of the motion the fault happens in (-1: use at_s)", -1, 10**7)
+    after_s: float = _f(0.0, "s", "time into that motion", 0.0, 1e5)
+    reflex: str = _f("cartesian_reflex", "", "reflex kind: an error flag name (kind=reflex)")
+    cycles: int = _f(0, "cycles", "commands lost (kind=lost_commands)", 0, 10**6)
+    joint: int = _f(1, "", "joint 1..7 (kind=joint_offset)", 1, 7)
+    offset_rad: float = _f(0.0, "rad", "joint offset added to the measured position (kind=joint_offset)",
+                           -0.5, 0.5)
+    link: int = _f(7, "", "link 1..7 the force acts on (kind=external_force)", 1, 7)
+    force_n: tuple[float, ...] = _f((0.0, 0.0, 0.0), "N", "force in the lab frame (kind=external_force)",
+                                    -1e4, 1e4, length=3)
+    duration_s: float = _f(0.1, "s", "how long the force or user stop lasts", 0.0, 1e5)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    waypoints_deg: tuple[tuple[float, ...], ...] = _f(
+        ((10.0, -30.0, 10.0, -120.0, 5.0, 95.0, 60.0),
+         (30.0, -20.0, 20.0, -110.0, -10.0, 100.0, 20.0),
+         (0.0, 10.0, 0.0, -100.0, 0.0, 115.0, 45.0),
+         (-30.0, -10.0, -20.0, -125.0, 15.0, 110.0, 90.0),
+         (-10.0, -40.0, 0.0, -140.0, 0.0, 100.0, 10.0),
+         (0.0, -45.0, 0.0, -135.0, 0.0, 90.0, 45.0)),
+        "deg", "joint way-points of the demo motion (one straight segment each)", -360.0, 360.0, length=7)
+    exposure_s: float = _f(1.0, "s", "still time at each way-point (skipped by the sim clock)", 0.0, 60.0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = _f("default", "", "scenario name")
+    seed: int = _f(0, "", "seed of every random process of the run", 0, 2**63 - 1)
+    speed_factor: float = _f(0.5, "", "fraction of the velocity, acceleration and jerk limits used",
+                             0.0, 1.0, lo_open=True)
+    lab: LabConfig = field(default_factory=LabConfig)
+    holder: HolderConfig = field(default_factory=HolderConfig)
+    sample: SampleConfig = field(default_factory=SampleConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    driver: DriverConfig = field(default_factory=DriverConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    box: BoxConfig = field(default_factory=BoxConfig)
+    faults: tuple[FaultConfig, ...] = field(default=(), metadata={
+        "unit": "", "doc": "fault schedule: a list of [[faults]] tables (see the faults.* keys)"})
+    demo: DemoConfig = field(default_factory=DemoConfig)
+
+
+# ---------------------------------------------------------------------------------------
+# loading and validation
+
+_SECTIONS = {f.name: f.type for f in dataclasses.fields(Scenario)}
+_HINTS_CACHE: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    if cls not in _HINTS_CACHE:
+        _HINTS_CACHE[cls] = typing.get_type_hints(cls)
+    return _HINTS_CACHE[cls]
+
+
+def _describe_allowed(f: dataclasses.Field, hint: Any) -> str:
+    m = f.metadata
+    if m.get("choices"):
+        return "one of " + ", ".join(repr(c) for c in m["choices"])
+    parts = []
+    if m.get("length"):
+        parts.append(f"{m['length']} numbers" if hint is not tuple[tuple[float, ...], ...]
+                     else f"a list of lists of {m['length']} numbers")
+    lo, hi = m.get("lo"), m.get("hi")
+    if lo is not None and hi is not None:
+        parts.append(f"{'(' if m.get('lo_open') else '['}{lo:g}, {hi:g}] {m.get('unit', '')}".strip())
+    return ", each in ".join(parts) if parts else _type_name(hint)
+
+
+def _type_name(hint: Any) -> str:
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(hint, str(hint))
+
+
+def _check_number(key: str, value: Any, hint: type, f: dataclasses.Field, problems: list[str]) -> Any:
+    if hint is bool:
+        if not isinstance(value, bool):
+            problems.append(f"{key} = {value!r}: wrong type, expected true or false")
+            return None
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (hint is int and not isinstance(value, int)):
+        problems.append(f"{key} = {value!r}: wrong type, expected {_type_name(hint)}")
+        return None
+    if isinstance(value, float) and not math.isfinite(value):
+        problems.append(f"{key} = {value!r}: must be finite")
+        return None
+    m = f.metadata
+    lo, hi = m.get("lo"), m.get("hi")
+    if lo is not None and (value < lo or (m.get("lo_open") and value == lo)) or hi is not None and value > hi:
+        problems.append(f"{key} = {value!r}: out of range, allowed {_describe_allowed(f, hint)}")
+        return None
+    return hint(value)
+
+
+def _convert(key: str, value: Any, hint: Any, f: dataclasses.Field, problems: list[str]) -> Any:
+    if hint in (float, int, bool):
+        return _check_number(key, value, hint, f, problems)
+    if hint is str:
+        if not isinstance(value, str):
+            problems.append(f"{key} = {value!r}: wrong type, expected a string")
+            return None
+        choices = f.metadata.get("choices")
+        if choices and value not in choices:
+            problems.append(f"{key} = {value!r}: not allowed, expected {_describe_allowed(f, hint)}")
+            return None
+        return value
+    if hint == tuple[float, ...]:
+        n = f.metadata.get("length")
+        if not isinstance(value, (list, tuple)) or (n and len(value) != n):
+            problems.append(f"{key} = {value!r}: expected a list of {n} numbers")
+            return None
+        out = [_check_number(f"{key}[{i}]", v, float, f, problems) for i, v in enumerate(value)]
+        return None if any(o is None for o in out) else tuple(out)
+    if hint == tuple[tuple[float, ...], ...]:
+        if not isinstance(value, (list, tuple)) or not value:
+            problems.append(f"{key} = {value!r}: expected a non-empty list of lists")
+            return None
+        rows = [_convert(f"{key}[{i}]", row, tuple[float, ...], f, problems) for i, row in enumerate(value)]
+        return None if any(r is None for r in rows) else tuple(rows)
+    raise TypeError(f"unsupported config type {hint} for {key}")  # a schema bug, not user input
+
+
+def _build(cls: type, data: Any, prefix: str, problems: list[str]) -> Any:
+    if not isinstance(data, dict):
+        problems.append(f"{prefix or 'top level'} = {data!r}: expected a table")
+        return cls()
+    hints = _hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        full = f"{prefix}{key}"
+        if key not in fields:
+            allowed = ", ".join(sorted(fields))
+            problems.append(f"{full}: unknown key, allowed keys here: {allowed}")
+            continue
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            kwargs[key] = _build(hint, value, f"{full}.", problems)
+        elif hint == tuple[FaultConfig, ...]:
+            if not isinstance(value, list):
+                problems.append(f"{full} = {value!r}: expected a list of [[faults]] tables")
+                continue
+            kwargs[key] = tuple(_build(FaultConfig, v, f"{full}[{i}].", problems) for i, v in enumerate(value))
+        else:
+            converted = _convert(full, value, hint, fields[key], problems)
+            if converted is not None:
+                kwargs[key] = converted
+    return cls(**kwargs)
+
+
+def _set_dotted(data: dict, dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    node = data
+    for p in parts[:-1]:
+        nxt = node.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError([f"--set {dotted}: {p} is not a table"], "override")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse ``key=value`` with a TOML value; a bare word is taken as a string."""
+    if "=" not in text:
+        raise ConfigError([f"--set {text!r}: expected key=value"], "override")
+    key, raw = (s.strip() for s in text.split("=", 1))
+    if not key:
+        raise ConfigError([f"--set {text!r}: empty key"], "override")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def scenario_from_dict(data: dict, overrides: tuple[str, ...] = (), source: str = "config") -> Scenario:
+    """Build and validate a Scenario from parsed TOML plus ``key=value`` overrides."""
+    data = _deep_copy(data)
+    for text in overrides:
+        key, value = parse_override(text)
+        _set_dotted(data, key, value)
+    problems: list[str] = []
+    scenario = _build(Scenario, data, "", problems)
+    if not problems:
+        problems.extend(check_geometry(scenario))
+    if problems:
+        raise ConfigError(problems, source)
+    return scenario
+
+
+def load_scenario(path: "str | Path", overrides: tuple[str, ...] = ()) -> Scenario:
+    """Load a TOML scenario file; raises ConfigError with every problem found."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError([f"cannot read {path}: {exc.strerror}"], str(path)) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"not valid TOML: {exc}"], str(path)) from None
+    return scenario_from_dict(data, overrides, str(path))
+
+
+def _deep_copy(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _deep_copy(v) for k, v in d.items()}
+    if isinstance(d, list):
+        return [_deep_copy(v) for v in d]
+    return d
+
+
+# ---------------------------------------------------------------------------------------
+# cross-field checks (impossible geometry)
+
+def check_geometry(s: Scenario) -> list[str]:
+    """Problems no single key shows: geometry that cannot be built or reached."""
+    from drivers.robot_model import ARM_REACH_M, holder_frames  # local: robot_model imports config
+
+    p: list[str] = []
+    h, smp, lab = s.holder, s.sample, s.lab
+    if h.cylinder_inner_diameter_m >= h.cylinder_outer_diameter_m:
+        p.append(f"holder.cylinder_inner_diameter_m = {h.cylinder_inner_diameter_m}: must be smaller than "
+                 f"holder.cylinder_outer_diameter_m = {h.cylinder_outer_diameter_m}")
+    r_in, r_out, r_s = h.cylinder_inner_diameter_m / 2, h.cylinder_outer_diameter_m / 2, h.sphere_diameter_m / 2
+    if not (r_in + r_s <= h.helix_radius_m <= r_out - r_s):
+        p.append(f"holder.helix_radius_m = {h.helix_radius_m}: the spheres must sit in the cylinder wall, allowed "
+                 f"[{r_in + r_s:.4f}, {r_out - r_s:.4f}] m for the given diameters")
+    if h.helix_z_end_m <= h.helix_z_start_m:
+        p.append(f"holder.helix_z_end_m = {h.helix_z_end_m}: must be above holder.helix_z_start_m = {h.helix_z_start_m}")
+    if h.helix_z_end_m + r_s > h.cylinder_height_m or h.helix_z_start_m < r_s:
+        p.append(f"holder.helix_z_end_m = {h.helix_z_end_m}: the helix must fit in the cylinder, allowed "
+                 f"heights [{r_s:.4f}, {h.cylinder_height_m - r_s:.4f}] m")
+    top = smp.plate_height_m + smp.size_m[2]
+    if smp.plate_height_m < smp.plate_thickness_m:
+        p.append(f"sample.plate_height_m = {smp.plate_height_m}: must be at least the plate thickness "
+                 f"{smp.plate_thickness_m} m")
+    if top > h.cylinder_height_m:
+        p.append(f"sample.size_m[2] = {smp.size_m[2]}: the sample on the plate at {smp.plate_height_m} m ends at "
+                 f"{top:.4f} m, above the cylinder top at holder.cylinder_height_m = {h.cylinder_height_m} m")
+    half_diag = 0.5 * math.hypot(smp.size_m[0], smp.size_m[1])
+    if half_diag > r_in:
+        p.append(f"sample.size_m = {list(smp.size_m)}: the sample footprint (diagonal {2 * half_diag:.4f} m) does "
+                 f"not fit the bore, holder.cylinder_inner_diameter_m = {h.cylinder_inner_diameter_m} m")
+    base = lab.robot_base_xyz_m
+    if abs(base[2] - lab.table_top_z_m) > 1e-6:
+        p.append(f"lab.robot_base_xyz_m[2] = {base[2]}: the base must stand on the table, "
+                 f"lab.table_top_z_m = {lab.table_top_z_m}")
+    tx, ty = lab.table_centre_xy_m
+    if abs(base[0] - tx) > lab.table_size_m[0] / 2 or abs(base[1] - ty) > lab.table_size_m[1] / 2:
+        p.append(f"lab.robot_base_xyz_m = {list(base)}: the base is off the table "
+                 f"(centre {list(lab.table_centre_xy_m)}, size {list(lab.table_size_m[:2])})")
+    if lab.table_top_z_m >= 0.0:
+        p.append(f"lab.table_top_z_m = {lab.table_top_z_m}: the table must be below the isocentre (z=0)")
+    if p:
+        return p
+    # Reach: the sample centre sits at the isocentre; the flange is a fixed distance from it,
+    # and the flange can be at most ARM_REACH_M from the shoulder (joint 2).
+    d_flange = float(math.dist((0, 0, 0), holder_frames(s.holder, s.sample)["sample_centre"][:3, 3]))
+    shoulder = (base[0], base[1], base[2] + 0.333)
+    d = math.dist(shoulder, (0.0, 0.0, 0.0))
+    if d > ARM_REACH_M + d_flange:
+        p.append(f"lab.robot_base_xyz_m = {list(base)}: the isocentre is {d:.3f} m from the shoulder, beyond the arm's "
+                 f"reach of {ARM_REACH_M:.3f} m plus the holder's {d_flange:.3f} m: the sample cannot be reached")
+    hx, hy = lab.hutch_centre_xy_m
+    for name, (x, y) in (("source", (-lab.source_to_isocentre_m, 0.0)), ("detector", (lab.isocentre_to_detector_m, 0.0)),
+                         ("robot base", (base[0], base[1]))):
+        if abs(x - hx) > lab.hutch_size_m[0] / 2 or abs(y - hy) > lab.hutch_size_m[1] / 2:
+            p.append(f"lab.hutch_size_m = {list(lab.hutch_size_m)}: the {name} at ({x:.3f}, {y:.3f}) m is outside the "
+                     f"hutch centred at {list(lab.hutch_centre_xy_m)}")
+    if lab.hutch_floor_z_m >= lab.table_top_z_m - lab.table_size_m[2]:
+        p.append(f"lab.hutch_floor_z_m = {lab.hutch_floor_z_m}: must be below the table")
+    if s.driver.arm not in ARM_DRIVERS:
+        p.append(f"driver.arm = {s.driver.arm!r}: unknown arm driver, allowed: {', '.join(ARM_DRIVERS)}")
+    for i, fc in enumerate(s.faults):
+        key = f"faults[{i}]"
+        if (fc.at_s < 0) == (fc.motion < 0):
+            p.append(f"{key}: give exactly one trigger, at_s >= 0 or motion >= 0 (got at_s={fc.at_s}, motion={fc.motion})")
+        if fc.kind == "reflex":
+            from drivers.errors import ERROR_INDEX
+            if fc.reflex not in ERROR_INDEX:
+                p.append(f"{key}.reflex = {fc.reflex!r}: not an error flag name of the box")
+        if fc.kind == "lost_commands" and fc.cycles < 1:
+            p.append(f"{key}.cycles = {fc.cycles}: lost_commands needs at least 1 cycle")
+    return p
+
+
+#: Arm driver names the factory knows (see drivers.factory).
+ARM_DRIVERS = ("sim", "franka")
+
+
+# ---------------------------------------------------------------------------------------
+# the key table (README)
+
+def iter_keys(cls: type = Scenario, prefix: str = "") -> typing.Iterator[tuple[str, str, Any, str, str]]:
+    """Yield (key, type, default, unit, meaning) for every leaf key of the schema."""
+    hints = _hints(cls)
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            yield from iter_keys(hint, f"{prefix}{f.name}.")
+        elif hint == tuple[FaultConfig, ...]:
+            yield from iter_keys(FaultConfig, f"{prefix}{f.name}[].")
+        else:
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore
+            tname = {float: "float", int: "int", bool: "bool", str: "string",
+                     tuple[float, ...]: f"float[{f.metadata.get('length')}]",
+                     tuple[tuple[float, ...], ...]: f"float[][{f.metadata.get('length')}]"}[hint]
+            doc = f.metadata.get("doc", "")
+            allowed = _describe_allowed(f, hint) if (f.metadata.get("choices") or f.metadata.get("lo") is not None) else ""
+            yield (prefix + f.name, tname, default, f.metadata.get("unit", ""), doc + (f" ({allowed})" if allowed else ""))
+
+
+def _fmt_default(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_fmt_default(x) for x in v) + "]"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def key_table_markdown() -> str:
+    """The README's table of every config key, generated from the schema."""
+    rows = ["| key | type | default | unit | meaning |", "|---|---|---|---|---|"]
+    for key, tname, default, unit, doc in iter_keys():
+        d = _fmt_default(default)
+        if len(d) > 60:
+            d = "see configs/default.toml"
+        rows.append(f"| `{key}` | {tname} | `{d}` | {unit} | {doc.replace('|', '/')} |")
+    return "\n".join(rows)

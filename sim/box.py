@@ -1,0 +1,625 @@
+"""The emulated Franka controller box.
+
+It takes one joint position command per 1 ms cycle and advances on its own simulated
+clock (an integer cycle counter), as fast as the CPU allows. Each cycle it checks what the
+real box checks: joint position limits (of the command and of the measured position); the
+motion generator's velocity, acceleration and jerk limits, computed from backward finite
+differences of the commands (velocity_limits_violation, velocity_discontinuity,
+acceleration_discontinuity); the start pose of the first command; self-collision of the
+command extrapolated over a short horizon, on the box's own inflated capsule model;
+contact reflexes from external torques estimated from lab contacts; and missing commands,
+bridged by constant-acceleration extrapolation for ``box.bridge_cycles`` cycles before
+communication_constraints_violation.
+
+A violation puts the box in Reflex mode: the arm brakes to rest within its acceleration
+and jerk limits (Ruckig, velocity interface), the flags are set under libfranka's names and
+the motion ends with an outcome carrying them and the last cycles of state. Automatic error
+recovery clears the flags and moves the joints slightly, so the arm ends off its path.
+
+Chunked evaluation: commands are processed in blocks; every check is vectorised over the
+block, the first failing cycle is found, and only cycles before it are committed. Results
+are identical to a cycle-by-cycle evaluation (the tests compare both).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+from ruckig import ControlInterface, InputParameter, Result, Ruckig, Synchronization, Trajectory
+
+from drivers.base import ArmState, CollisionBehavior, RobotMode
+from drivers.config import FaultConfig, Scenario
+from drivers.errors import ERROR_INDEX, NO_ERRORS, CommandRejected, ErrorFlags
+from drivers.robot_model import base_transform, forward_kinematics, home_rad, limits_for
+from sim.contacts import ContactModel, point_jacobian
+from sim.self_collision import SelfCollisionModel
+
+DT = 1e-3
+CHUNK = 1000  # cycles evaluated together
+
+
+@dataclass(frozen=True)
+class CycleLog:
+    """Per-cycle state, one row per cycle: box time (s), measured q (rad), dq (rad/s),
+    commanded q_c (rad), estimated external torque (Nm), robot mode (RobotMode value)."""
+
+    time_s: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    q_c: np.ndarray
+    tau_ext: np.ndarray
+    mode: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.time_s)
+
+    @staticmethod
+    def empty() -> "CycleLog":
+        z7 = np.zeros((0, 7))
+        return CycleLog(np.zeros(0), z7, z7, z7, z7, np.zeros(0, dtype=np.int8))
+
+    @staticmethod
+    def concat(logs: "list[CycleLog]") -> "CycleLog":
+        logs = [lg for lg in logs if len(lg)]
+        if not logs:
+            return CycleLog.empty()
+        return CycleLog(*(np.concatenate([getattr(lg, f) for lg in logs])
+                          for f in ("time_s", "q", "dq", "q_c", "tau_ext", "mode")))
+
+    def tail(self, n: int) -> "CycleLog":
+        return CycleLog(*(getattr(self, f)[-n:] for f in ("time_s", "q", "dq", "q_c", "tau_ext", "mode")))
+
+
+@dataclass(frozen=True)
+class MotionOutcome:
+    """How a call to ``ControllerBox.stream`` ended.
+
+    status: "running" (more commands expected), "finished" (at rest at the last command,
+    Idle), "stopped" (braked on request, Idle), "aborted" (a check fired; Reflex mode) or
+    "user_stopped". ``errors``/``detail``/``cycle`` describe an abort; ``consumed`` is the
+    number of commands taken from the call; ``tail`` the last cycles of state.
+    """
+
+    status: str
+    consumed: int
+    errors: ErrorFlags = NO_ERRORS
+    cycle: int = -1
+    time_s: float = float("nan")
+    detail: str = ""
+    stop_reason: Optional[str] = None
+    tail: CycleLog = field(default_factory=CycleLog.empty)
+
+
+@dataclass
+class _Fault:
+    spec: FaultConfig
+    cycle: int = -1  # absolute trigger cycle once known
+    done: bool = False
+
+
+class ControllerBox:
+    """The emulated box for one arm.
+
+    Args:
+        scenario: the run's scenario (limits, holder, box settings, fault schedule, seed).
+        lab: a ``sim.lab.Lab`` for contact torques, or None (no contacts).
+        q0: initial joint positions, rad (default: the scenario's home).
+        record: keep the full per-cycle log in memory (``cycle_log``); otherwise only a
+            running sha256 of it and the last ``box.log_tail_cycles`` cycles are kept.
+    """
+
+    def __init__(self, scenario: Scenario, lab=None, q0: Optional[np.ndarray] = None, record: bool = False):
+        self.scenario = scenario
+        cfg = scenario.box
+        self.cfg = cfg
+        self.limits = limits_for(scenario.robot.model)
+        self.rng = np.random.default_rng(scenario.seed)
+        self.base = base_transform(scenario.lab.robot_base_xyz_m, math.radians(scenario.lab.robot_base_yaw_deg))
+        self.self_collision = SelfCollisionModel(scenario.holder, scenario.sample, cfg.self_collision_margin_m)
+        self.self_collision_enabled = cfg.self_collision_check
+        self.lab = lab
+        self.contacts = (ContactModel(lab, scenario.holder, scenario.sample, self.base, cfg.contact_stiffness_n_per_m)
+                         if lab is not None else None)
+        self.contact_enabled = cfg.contact_check and lab is not None
+        self.behavior = CollisionBehavior(
+            tuple(cfg.lower_torque_nm), tuple(cfg.upper_torque_nm), tuple(cfg.lower_torque_nm),
+            tuple(cfg.upper_torque_nm), tuple(cfg.lower_force), tuple(cfg.upper_force),
+            tuple(cfg.lower_force), tuple(cfg.upper_force))
+        q0 = home_rad(scenario) if q0 is None else np.asarray(q0, dtype=float)
+        self.cycle = 0
+        self.q_c = q0.copy()  # last command (desired position)
+        self.offset = np.zeros(7)  # measured minus commanded position (joint offset faults)
+        self.dq = np.zeros(7)
+        self.ddq = np.zeros(7)
+        self._hist = np.tile(q0, (3, 1))  # last three commands, oldest first
+        self.tau_ext = np.zeros(7)
+        self.mode = RobotMode.IDLE
+        self.errors = NO_ERRORS
+        self.last_motion_errors = NO_ERRORS
+        self.motion_index = -1
+        self._motion_start = 0
+        self._first_command = False
+        self._missing_run = 0
+        self._received = np.ones(100, dtype=bool)
+        self._user_stop_until = -1
+        self._user_stop_s = 0.0
+        self._forces: list[tuple[int, int, int, np.ndarray]] = []  # (start, end, link, force)
+        self.faults = [_Fault(f) for f in scenario.faults]
+        for f in self.faults:
+            if f.spec.at_s >= 0:
+                f.cycle = int(round(f.spec.at_s / DT))
+        self.events: list[str] = []
+        self.record = record
+        self._log_parts: list[CycleLog] = []
+        self._tail = CycleLog.empty()
+        self._digest = hashlib.sha256()
+        self.log(f"box up: model {scenario.robot.model}, seed {scenario.seed}, self-collision "
+                 f"{'on' if self.self_collision_enabled else 'off'} (margin {cfg.self_collision_margin_m} m, "
+                 f"look-ahead {cfg.self_collision_lookahead_s} s), contacts {'on' if self.contact_enabled else 'off'}, "
+                 f"bridge {cfg.bridge_cycles} cycles")
+
+    # ------------------------------------------------------------------ state and log
+    @property
+    def time_s(self) -> float:
+        return self.cycle * DT
+
+    @property
+    def q(self) -> np.ndarray:
+        """Measured joint positions, rad."""
+        return self.q_c + self.offset
+
+    def log(self, text: str) -> None:
+        self.events.append(f"[t={self.time_s:9.3f} s] {text}")
+
+    def _refresh_mode(self) -> None:
+        if self.mode == RobotMode.USER_STOPPED and 0 <= self._user_stop_until <= self.cycle:
+            self.mode = RobotMode.IDLE
+            self.log("user stop released: Idle")
+
+    def state(self) -> ArmState:
+        self._refresh_mode()
+        return ArmState(self.time_s, self.q.copy(), self.dq.copy(), self.q_c.copy(), self.tau_ext.copy(),
+                        self.mode, self.errors, self.last_motion_errors,
+                        float(self._received.mean()))
+
+    def _append_log(self, part: CycleLog) -> None:
+        if not len(part):
+            return
+        for name in ("time_s", "q", "dq", "q_c", "tau_ext", "mode"):
+            self._digest.update(np.ascontiguousarray(getattr(part, name)).tobytes())
+        if self.record:
+            self._log_parts.append(part)
+        self._tail = CycleLog.concat([self._tail, part]).tail(self.cfg.log_tail_cycles)
+
+    @property
+    def cycle_log(self) -> CycleLog:
+        """The full per-cycle log (only with ``record=True``)."""
+        if not self.record:
+            raise RuntimeError("the box was built with record=False; use log_digest()")
+        return CycleLog.concat(self._log_parts)
+
+    def log_digest(self) -> str:
+        """sha256 over every logged cycle (time, q, dq, q_c, tau_ext, mode), hex."""
+        return self._digest.copy().hexdigest()
+
+    # ------------------------------------------------------------------ settings
+    def set_collision_behavior(self, behavior: CollisionBehavior) -> None:
+        if self.mode == RobotMode.MOVE:
+            raise CommandRejected("set_collision_behavior during a motion", self.mode.name, self.errors)
+        self.behavior = behavior
+        self.log(f"collision behavior set: upper torque {list(behavior.upper_torque_nominal)} Nm, "
+                 f"upper force {list(behavior.upper_force_nominal)}")
+
+    def set_self_collision_check(self, enabled: bool) -> None:
+        """Switch the internal self-collision check (for benchmarks and tests)."""
+        self.self_collision_enabled = enabled
+
+    def inject(self, fault: FaultConfig) -> None:
+        """Add a fault to the schedule (same semantics as a [[faults]] entry)."""
+        f = _Fault(fault)
+        if fault.at_s >= 0:
+            f.cycle = int(round(fault.at_s / DT))
+        elif fault.motion == self.motion_index and self.mode == RobotMode.MOVE:
+            f.cycle = self._motion_start + int(round(fault.after_s / DT))
+        self.faults.append(f)
+
+    # ------------------------------------------------------------------ idle time
+    def idle(self, duration_s: float) -> None:
+        """Let ``duration_s`` pass at rest without simulating cycles (exposures)."""
+        if duration_s < 0:
+            raise ValueError(f"duration_s = {duration_s}: must be >= 0")
+        if self.mode == RobotMode.MOVE:
+            raise CommandRejected("idle during a motion", self.mode.name, self.errors)
+        end = self.cycle + int(round(duration_s / DT))
+        for f in self.faults:  # joint offsets that fall into idle time still happen
+            if not f.done and 0 <= f.cycle < end and f.spec.kind == "joint_offset":
+                self.offset[f.spec.joint - 1] += f.spec.offset_rad
+                f.done = True
+                self.log(f"fault: joint {f.spec.joint} offset {f.spec.offset_rad:+.4f} rad (while idle)")
+        self.cycle = end
+        self._refresh_mode()
+
+    # ------------------------------------------------------------------ motions
+    def start_motion(self) -> None:
+        """Enter Move mode for a joint position motion (libfranka's Move command)."""
+        self._refresh_mode()
+        if self.mode != RobotMode.IDLE or self.errors:
+            raise CommandRejected("cannot start a motion", self.mode.name, self.errors)
+        self.motion_index += 1
+        self._motion_start = self.cycle
+        self.mode = RobotMode.MOVE
+        self.last_motion_errors = NO_ERRORS
+        self._first_command = True
+        self._missing_run = 0
+        self._hist = np.tile(self.q_c, (3, 1))
+        self.self_collision.reset()
+        if self.contacts is not None:
+            self.contacts.reset()
+        for f in self.faults:
+            if not f.done and f.cycle < 0 and f.spec.motion == self.motion_index:
+                f.cycle = self._motion_start + int(round(f.spec.after_s / DT))
+        self.log(f"Move: motion {self.motion_index} started (joint position, joint impedance)")
+
+    def stream(self, commands: np.ndarray, missing: Optional[np.ndarray] = None, finished: bool = True,
+               stop_condition: Optional[Callable[[ArmState], Optional[str]]] = None) -> MotionOutcome:
+        """Feed commands, one row per cycle.
+
+        Args:
+            commands: (n, 7) joint position commands, rad.
+            missing: optional (n,) bool; True marks a cycle whose command never arrived.
+            finished: the last row carries motion_generation_finished: end the motion there.
+            stop_condition: called with the state after each cycle; a returned reason makes
+                the box brake to rest and end the motion ("stopped").
+        """
+        if self.mode != RobotMode.MOVE:
+            raise CommandRejected("no motion running", self.mode.name, self.errors)
+        commands = np.asarray(commands, dtype=float)
+        if commands.ndim != 2 or commands.shape[1] != 7:
+            raise ValueError(f"commands must have shape (n, 7), got {commands.shape}")
+        n = len(commands)
+        miss_all = np.zeros(n, dtype=bool) if missing is None else np.asarray(missing, dtype=bool)
+        if finished and n:
+            # after motion_generation_finished the box holds the last command: three more
+            # cycles at it show whether the motion really ended at rest
+            commands = np.vstack([commands, np.repeat(commands[-1:], 3, axis=0)])
+            miss_all = np.concatenate([miss_all, np.zeros(3, dtype=bool)])
+        total = len(commands)
+        pos = 0
+        while pos < total:
+            m = min(CHUNK, total - pos)
+            out = self._chunk(commands[pos:pos + m], miss_all[pos:pos + m], stop_condition)
+            if out is not None:
+                return MotionOutcome(out.status, min(n, pos + out.consumed), out.errors, out.cycle, out.time_s,
+                                     out.detail, out.stop_reason, out.tail)
+            pos += m
+        if finished:
+            self.mode = RobotMode.IDLE
+            self.dq[:] = 0.0
+            self.ddq[:] = 0.0
+            self.log(f"Idle: motion {self.motion_index} finished after {self.cycle - self._motion_start} cycles")
+            return MotionOutcome("finished", n, tail=self._tail)
+        return MotionOutcome("running", n, tail=self._tail)
+
+    def stop_motion(self, reason: str = "stop requested") -> MotionOutcome:
+        """Brake a running motion to rest (libfranka's StopMove); the box ends Idle."""
+        if self.mode != RobotMode.MOVE:
+            return MotionOutcome("stopped", 0, stop_reason=reason, tail=self._tail)
+        n = self._brake(RobotMode.MOVE)
+        self.mode = RobotMode.IDLE
+        self.log(f"Idle: motion {self.motion_index} stopped ({reason}); braked in {n} cycles")
+        return MotionOutcome("stopped", 0, stop_reason=reason, tail=self._tail)
+
+    # ------------------------------------------------------------------ one chunk
+    def _chunk(self, cmd: np.ndarray, miss: np.ndarray, stop_condition) -> Optional[MotionOutcome]:
+        cfg, lim = self.cfg, self.limits
+        n = len(cmd)
+        c0 = self.cycle + 1  # absolute cycle of row 0
+        cycles = np.arange(c0, c0 + n)
+        cmd = cmd.copy()
+        miss = miss.copy()
+        events: list[tuple[int, int, str, str]] = []  # (row, priority, flag or kind, detail)
+
+        # faults scheduled in this chunk
+        offsets = np.tile(self.offset, (n, 1))
+        forces: list[tuple[int, int, int, np.ndarray]] = []
+        for f in self.faults:
+            if f.done or f.cycle < 0 or f.cycle >= c0 + n:
+                continue
+            r = max(f.cycle - c0, 0)
+            k = f.spec.kind
+            if k == "lost_commands":
+                miss[r:r + f.spec.cycles] = True
+                if f.cycle + f.spec.cycles <= c0 + n:
+                    f.done = True
+                else:  # the rest of the loss falls into the next chunk
+                    f.spec = _replace(f.spec, cycles=f.spec.cycles - (n - r))
+                    f.cycle = c0 + n
+                continue
+            if k == "joint_offset":
+                offsets[r:, f.spec.joint - 1] += f.spec.offset_rad
+                events.append((r, 90, "joint_offset", f"joint {f.spec.joint} offset {f.spec.offset_rad:+.4f} rad"))
+            elif k == "external_force":
+                end = f.cycle + max(1, int(round(f.spec.duration_s / DT)))
+                self._forces.append((f.cycle, end, f.spec.link, np.array(f.spec.force_n)))
+                events.append((r, 90, "external_force", f"{list(f.spec.force_n)} N on link {f.spec.link}"))
+            elif k == "reflex":
+                events.append((r, 0, f.spec.reflex, "injected fault"))
+            elif k == "user_stop":
+                events.append((r, 0, "user_stop", "injected user stop"))
+                self._user_stop_s = f.spec.duration_s
+            f.done = True
+
+        # missing commands: constant-acceleration extrapolation, then give up
+        if miss.any():
+            hist = self._hist.copy()
+            run = self._missing_run
+            for r in range(n):
+                if miss[r]:
+                    run += 1
+                    if run > cfg.bridge_cycles:
+                        events.append((r, 1, "communication_constraints_violation",
+                                       f"{run} consecutive commands missing (bridge {cfg.bridge_cycles})"))
+                        cmd[r:] = hist[-1]
+                        break
+                    cmd[r] = 3 * hist[-1] - 3 * hist[-2] + hist[-3]  # constant acceleration
+                else:
+                    run = 0
+                hist = np.vstack([hist[1:], cmd[r]])
+        received = ~miss
+        if cfg.min_success_rate > 0:
+            window = np.concatenate([self._received, received])
+            rate = (np.convolve(window.astype(float), np.ones(100), "valid") / 100.0)[1:]
+            low = np.flatnonzero(rate < cfg.min_success_rate)
+            if len(low):
+                events.append((int(low[0]), 1, "communication_constraints_violation",
+                               f"control_command_success_rate {rate[low[0]]:.2f} < {cfg.min_success_rate}"))
+
+        # finite differences of the commands, as the box computes them
+        h = np.vstack([self._hist, cmd])
+        v = np.diff(h, axis=0) / DT  # (n+2)
+        a = np.diff(v, axis=0) / DT  # (n+1)
+        j = np.diff(a, axis=0) / DT  # (n)
+        v, a = v[2:], a[1:]
+        tol = 1.0 + cfg.limit_tolerance
+
+        def first(mask2d: np.ndarray, flag: str, what: str, values: np.ndarray, lo, hi, prio: int) -> None:
+            rows = np.flatnonzero(mask2d.any(axis=1))
+            if len(rows):
+                r = int(rows[0])
+                jnt = int(np.flatnonzero(mask2d[r])[0])
+                lo_r = np.broadcast_to(lo, mask2d.shape)[r, jnt]
+                hi_r = np.broadcast_to(hi, mask2d.shape)[r, jnt]
+                events.append((r, prio, flag, f"{what} {values[r, jnt]:+.4f} at joint {jnt + 1}, "
+                                              f"allowed [{lo_r:.4f}, {hi_r:.4f}]"))
+
+        if self._first_command:
+            dev = np.abs(cmd[0] - self.q)
+            if np.any(dev > cfg.start_pose_tolerance_rad):
+                jnt = int(np.argmax(dev))
+                events.append((0, 2, "joint_position_motion_generator_start_pose_invalid",
+                               f"first command differs from the measured position by {dev[jnt]:.5f} rad at joint "
+                               f"{jnt + 1} (tolerance {cfg.start_pose_tolerance_rad} rad)"))
+        first((cmd < lim.q_min) | (cmd > lim.q_max), "joint_motion_generator_position_limits_violation",
+              "commanded position (rad)", cmd, lim.q_min, lim.q_max, 3)
+        meas = cmd + offsets
+        first((meas < lim.q_min) | (meas > lim.q_max), "joint_position_limits_violation", "measured position (rad)",
+              meas, lim.q_min, lim.q_max, 4)
+        vmax, amax, jmax = lim.dq_max * tol, lim.ddq_max * tol, lim.dddq_max * tol
+        first(np.abs(v) > vmax, "joint_motion_generator_velocity_limits_violation", "commanded velocity (rad/s)",
+              v, -vmax, vmax, 5)
+        first(np.abs(a) > amax, "joint_motion_generator_velocity_discontinuity",
+              "commanded acceleration (rad/s^2)", a, -amax, amax, 6)
+        first(np.abs(j) > jmax, "joint_motion_generator_acceleration_discontinuity", "commanded jerk (rad/s^3)",
+              j, -jmax, jmax, 7)
+
+        def earliest(evs) -> int:
+            stops = [r for r, p, k, _ in evs if p < 90]
+            return min(stops) if stops else n
+
+        e = earliest(events)
+        # self-collision of the extrapolated command, on the rows before any earlier event
+        if self.self_collision_enabled and e > 0:
+            hz = cfg.self_collision_lookahead_s
+            q_ext = cmd[:e] + v[:e] * hz + 0.5 * a[:e] * hz * hz
+            row, dist, pair = self.self_collision.first_collision(q_ext)
+            if row >= 0:
+                events.append((row, 8, "self_collision_avoidance_violation",
+                               f"links {pair[0]} and {pair[1]} (8 = holder) {-dist * 1000:.1f} mm into the "
+                               f"{cfg.self_collision_margin_m * 1000:.0f} mm margin, {hz * 1000:.0f} ms ahead"))
+                e = earliest(events)
+
+        # external torques: contacts with the lab, injected forces, noise
+        tau = np.zeros((n, 7))
+        wrench = np.zeros((n, 6))
+        if self.contact_enabled and e > 0:
+            t_c, w_c, touches = self.contacts.scan(meas[:e])
+            tau[:e] += t_c
+            wrench[:e] += w_c
+        active = [fr for fr in self._forces if fr[1] > c0 and fr[0] < c0 + n]
+        if active:
+            rb = self.base[:3, :3]
+            frames = forward_kinematics(meas[:e], self.base) if e > 0 else None
+            for start, end, link, force in active:
+                rows = np.arange(max(start - c0, 0), min(end - c0, e))
+                for r in rows:
+                    fr = frames[r]
+                    point = fr[link][:3, 3]
+                    tau[r] += point_jacobian(fr, link, point) @ force
+                    wrench[r, :3] += rb.T @ force
+                    wrench[r, 3:] += rb.T @ np.cross(point - fr[8][:3, 3], force)
+            self._forces = [fr for fr in self._forces if fr[1] > c0 + n]
+        if cfg.torque_noise_nm > 0:
+            tau += self.rng.normal(0.0, cfg.torque_noise_nm, size=(n, 7))
+        if e > 0:
+            accel = np.abs(a[:e]).max(axis=1) > 1e-3
+            up_t = np.where(accel[:, None], self.behavior.upper_torque_acceleration, self.behavior.upper_torque_nominal)
+            up_f = np.where(accel[:, None], self.behavior.upper_force_acceleration, self.behavior.upper_force_nominal)
+            first(np.abs(tau[:e]) > up_t, "joint_reflex", "external torque (Nm)", tau[:e], -up_t, up_t, 9)
+            first(np.abs(wrench[:e]) > up_f, "cartesian_reflex", "external wrench (N, Nm; x y z rx ry rz)",
+                  wrench[:e], -up_f, up_f, 9)
+            e = earliest(events)
+
+        # the caller's stop condition, on the state after each committed cycle
+        stop_row, stop_reason = -1, None
+        if stop_condition is not None and e > 0:
+            for r in range(e):
+                st = ArmState((c0 + r) * DT, meas[r], v[r], cmd[r], tau[r], RobotMode.MOVE, NO_ERRORS,
+                              NO_ERRORS, 1.0)
+                reason = stop_condition(st)
+                if reason:
+                    stop_row, stop_reason = r, str(reason)
+                    break
+        ncommit = e if stop_row < 0 else stop_row + 1
+
+        # commit rows [0, ncommit)
+        if ncommit > 0:
+            self._hist = h[ncommit:ncommit + 3]
+            self.q_c = cmd[ncommit - 1].copy()
+            self.offset = offsets[ncommit - 1].copy()
+            self.dq = v[ncommit - 1].copy()
+            self.ddq = a[ncommit - 1].copy()
+            self.tau_ext = tau[ncommit - 1].copy()
+            self._missing_run = _trailing_true(miss[:ncommit], self._missing_run)
+            self._received = np.concatenate([self._received, received[:ncommit]])[-100:]
+            self._first_command = False
+            self._append_log(CycleLog(cycles[:ncommit] * DT, meas[:ncommit], v[:ncommit], cmd[:ncommit],
+                                      tau[:ncommit], np.full(ncommit, int(RobotMode.MOVE), dtype=np.int8)))
+            self.cycle = int(cycles[ncommit - 1])
+        for r, p, k, detail in sorted(events):
+            if p >= 90 and r < ncommit:
+                self.log(f"fault: {detail}")
+        if stop_row >= 0:
+            nb = self._brake(RobotMode.MOVE)
+            self.mode = RobotMode.IDLE
+            self.log(f"Idle: motion {self.motion_index} stopped by the stop condition ({stop_reason}); "
+                     f"braked in {nb} cycles")
+            return MotionOutcome("stopped", ncommit, stop_reason=stop_reason, tail=self._tail)
+        stops = sorted((r, p, k, d) for r, p, k, d in events if p < 90 and r == e)
+        if not stops:
+            return None
+        # the motion ends at row e: the command of that row is not executed
+        names = sorted({k for _, _, k, _ in stops if k != "user_stop"}, key=lambda x: ERROR_INDEX[x])
+        detail = "; ".join(f"{k}: {d}" for _, _, k, d in stops)
+        t_fail = (c0 + e) * DT
+        self.cycle = c0 + e - 1
+        if any(k == "user_stop" for _, _, k, _ in stops) and not names:
+            nb = self._brake(RobotMode.USER_STOPPED)
+            self.mode = RobotMode.USER_STOPPED
+            self._user_stop_until = self.cycle + int(round(self._user_stop_s / DT))
+            self.log(f"UserStopped: motion {self.motion_index} aborted by the user stop; braked in {nb} cycles")
+            return MotionOutcome("user_stopped", e, cycle=c0 + e - self._motion_start - 1, time_s=t_fail,
+                                 detail=detail, tail=self._tail)
+        flags = ErrorFlags.of(names)
+        self.errors = flags
+        self.last_motion_errors = flags
+        self.mode = RobotMode.REFLEX
+        self.log(f"Reflex: motion {self.motion_index} aborted at cycle {c0 + e - self._motion_start - 1} "
+                 f"{flags}: {detail}")
+        nb = self._brake(RobotMode.REFLEX)
+        self.log(f"Reflex: braked to rest in {nb} cycles ({nb * DT:.3f} s)")
+        return MotionOutcome("aborted", e, flags, c0 + e - self._motion_start - 1, t_fail, detail, tail=self._tail)
+
+    # ------------------------------------------------------------------ braking
+    def _brake(self, mode: RobotMode) -> int:
+        """Bring the arm from its current velocity to rest within its acceleration and jerk
+        limits; logs the braking cycles under ``mode``. Returns the number of cycles."""
+        if not np.any(np.abs(self.dq) > 1e-12) and not np.any(np.abs(self.ddq) > 1e-12):
+            self.self_collision.reset()
+            return 0
+        lim = self.limits
+        inp = InputParameter(7)
+        inp.control_interface = ControlInterface.Velocity
+        inp.synchronization = Synchronization.No
+        inp.current_position = list(self.q_c)
+        inp.current_velocity = list(np.clip(self.dq, -lim.dq_max, lim.dq_max))
+        inp.current_acceleration = list(np.clip(self.ddq, -lim.ddq_max, lim.ddq_max))
+        inp.target_velocity = [0.0] * 7
+        inp.target_acceleration = [0.0] * 7
+        inp.max_velocity = list(lim.dq_max)
+        inp.max_acceleration = list(lim.ddq_max)
+        inp.max_jerk = list(lim.dddq_max)
+        traj = Trajectory(7)
+        res = Ruckig(7).calculate(inp, traj)
+        if res not in (Result.Working, Result.Finished):
+            raise RuntimeError(f"braking could not be computed: {res}")  # a box bug, not user input
+        steps = max(1, int(math.ceil(traj.duration / DT)))
+        rows = np.array([traj.at_time(min((k + 1) * DT, traj.duration))[0] for k in range(steps)])
+        vel = np.diff(np.vstack([self.q_c, rows]), axis=0) / DT
+        vel[-1] = 0.0
+        cyc = np.arange(self.cycle + 1, self.cycle + 1 + steps)
+        meas = rows + self.offset
+        self._append_log(CycleLog(cyc * DT, meas, vel, rows, np.tile(self.tau_ext, (steps, 1)),
+                                  np.full(steps, int(mode), dtype=np.int8)))
+        self.q_c = rows[-1].copy()
+        self._hist = np.tile(self.q_c, (3, 1))
+        self.dq[:] = 0.0
+        self.ddq[:] = 0.0
+        self.cycle = int(cyc[-1])
+        self.self_collision.reset()
+        if self.contacts is not None:
+            self.contacts.reset()
+        return steps
+
+    # ------------------------------------------------------------------ recovery
+    def automatic_error_recovery(self) -> None:
+        """Clear the errors and return to Idle, moving every joint slightly (as the real
+        routine does): at most ``box.recovery_max_offset_rad`` per joint, within the
+        position limits, to a configuration clear of self-collision on the box's model."""
+        self._refresh_mode()
+        if self.mode == RobotMode.MOVE:
+            raise CommandRejected("automatic error recovery during a motion", self.mode.name, self.errors)
+        if self.mode == RobotMode.USER_STOPPED:
+            raise CommandRejected("automatic error recovery while the user stop is pressed", self.mode.name,
+                                  self.errors)
+        if not self.errors and self.mode == RobotMode.IDLE:
+            self.log("automatic error recovery: nothing to recover")
+            return
+        lim = self.limits
+        cap = self.cfg.recovery_max_offset_rad
+        start = self.q_c.copy()
+        best, best_d = start, -np.inf
+        for _ in range(20):
+            delta = self.rng.uniform(-cap, cap, size=7)
+            target = np.clip(start + delta, lim.q_min + 1e-4, lim.q_max - 1e-4)
+            d, _ = self.self_collision.min_distance(target)
+            if d > best_d:
+                best, best_d = target, d
+            if d > 0:
+                break
+        self.mode = RobotMode.AUTOMATIC_ERROR_RECOVERY
+        self.log(f"AutomaticErrorRecovery: clearing {self.errors}, moving joints by up to "
+                 f"{np.abs(best - start).max():.4f} rad")
+        steps = max(2, int(round(self.cfg.recovery_duration_s / DT)))
+        s = np.arange(1, steps + 1) / steps
+        blend = s ** 3 * (10 - 15 * s + 6 * s * s)  # quintic: rest to rest
+        rows = start + blend[:, None] * (best - start)
+        vel = np.diff(np.vstack([start, rows]), axis=0) / DT
+        vel[-1] = 0.0
+        cyc = np.arange(self.cycle + 1, self.cycle + 1 + steps)
+        self._append_log(CycleLog(cyc * DT, rows + self.offset, vel, rows, np.zeros((steps, 7)),
+                                  np.full(steps, int(RobotMode.AUTOMATIC_ERROR_RECOVERY), dtype=np.int8)))
+        self.cycle = int(cyc[-1])
+        self.q_c = rows[-1].copy()
+        self._hist = np.tile(self.q_c, (3, 1))
+        self.errors = NO_ERRORS
+        self.tau_ext = np.zeros(7)
+        self.mode = RobotMode.IDLE
+        self.log("Idle: recovered")
+
+
+def _trailing_true(mask: np.ndarray, carry: int) -> int:
+    """Length of the run of True at the end of mask (plus ``carry`` if mask is all True)."""
+    if len(mask) == 0:
+        return carry
+    if mask.all():
+        return carry + len(mask)
+    return int(len(mask) - 1 - np.flatnonzero(~mask)[-1])
+
+
+def _replace(spec: FaultConfig, **kw) -> FaultConfig:
+    import dataclasses
+    return dataclasses.replace(spec, **kw)

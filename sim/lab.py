@@ -1,0 +1,670 @@
+"""The pybullet model of the lab: the Panda with the sample holder, and the static lab objects.
+
+Frames and units. Everything is in the lab frame of ``drivers.config``: origin at the
+isocentre, x along the central ray from the source to the detector, z up; lengths in m,
+joint angles in rad (the config's degrees are converted here). Link numbers follow
+``drivers.robot_model``: 0 = base (link0), 1..7 = link1..link7, 8 = flange (panda_link8);
+in distance and contact results 8 also stands for every holder link, which is rigidly
+fixed to the flange.
+
+Each ``Lab`` owns its own ``BulletClient`` (DIRECT unless a GUI is asked for) and its own
+temporary directory holding the generated URDF, so several labs can live in one process
+without sharing any pybullet state.
+
+The arm is pybullet_data's ``franka_panda/panda.urdf`` with the hand and fingers removed,
+the official joint limits of ``limits_for(scenario.robot.model)`` applied (the file's own
+``<limit>`` values are 0.0698 rad wider), and the holder appended to the flange as fixed
+links of primitive shapes built from ``holder_frames``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from typing import Iterable, Optional, Sequence
+
+import numpy as np
+import pybullet
+import pybullet_data
+from pybullet_utils.bullet_client import BulletClient
+
+from drivers.config import HolderConfig, SampleConfig, Scenario
+from drivers.robot_model import JointLimits, helix_points, holder_frames, limits_for, rpy_matrix
+
+#: The stock URDF the arm is generated from.
+PANDA_URDF = os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
+
+#: Links of the stock URDF that are not on the CT setup (the holder replaces the hand).
+REMOVED_LINKS = frozenset({"panda_hand", "panda_leftfinger", "panda_rightfinger", "panda_grasptarget"})
+
+#: Names of the arm joints J1..J7 in the URDF.
+ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+
+#: Prefix of every link (and joint) name of the holder.
+HOLDER_PREFIX = "holder_"
+
+#: Our link number of the flange; in results it also stands for the whole holder.
+FLANGE = 8
+
+#: Gap between the focal spot and the beam-side face of the source housing, m (see
+#: LabConfig.source_housing_size_m).
+SOURCE_FACE_GAP_M = 0.05
+
+_POM_DENSITY = 1410.0  # kg/m^3, only for the split of holder.mass_kg over the parts
+_ALUMINIUM_DENSITY = 2700.0  # kg/m^3, the helix spheres
+_MIN_MASS_KG = 1e-4
+_MIN_INERTIA = 1e-9
+
+_COLOURS = {
+    "gripper": (0.35, 0.35, 0.38, 1.0),
+    "cylinder": (0.92, 0.92, 0.86, 0.35),
+    "helix": (0.78, 0.78, 0.82, 1.0),
+    "plate": (0.55, 0.55, 0.58, 1.0),
+    "sample": (0.72, 0.32, 0.20, 1.0),
+    "table": (0.25, 0.25, 0.28, 1.0),
+    "source_housing": (0.55, 0.45, 0.20, 1.0),
+    "detector_housing": (0.20, 0.30, 0.55, 1.0),
+    "floor": (0.50, 0.50, 0.50, 1.0),
+    "wall": (0.80, 0.80, 0.80, 0.15),
+    "user": (0.90, 0.20, 0.20, 0.8),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class Contact:
+    """One penetrating closest point between the arm and an obstacle (lab frame).
+
+    Attributes:
+        link: our link number, 1..7, or 8 for the flange and every holder link.
+        point_on_arm_m: (3,) the deepest point on the arm's surface, m, lab frame.
+        normal: (3,) unit vector from the obstacle into the arm: the direction in which
+            the obstacle pushes the arm (pybullet's contactNormalOnB with the arm as A).
+        penetration_m: penetration depth, m, > 0.
+        obstacle: name of the obstacle body (a key of ``Lab.obstacles``).
+    """
+
+    link: int
+    point_on_arm_m: np.ndarray
+    normal: np.ndarray
+    penetration_m: float
+    obstacle: str
+
+
+# ---------------------------------------------------------------------------------------
+# small geometry helpers
+
+def _fmt(x: float) -> str:
+    """A float written so that parsing it gives back exactly the same double."""
+    return repr(float(x))
+
+
+def _fmt3(v: Iterable[float]) -> str:
+    return " ".join(_fmt(x) for x in v)
+
+
+def _rpy_from_matrix(r: np.ndarray) -> tuple[float, float, float]:
+    """URDF rpy (fixed axes x, y, z) of a 3x3 rotation; exact at pitch = +-pi/2 too."""
+    sp = -float(r[2, 0])
+    if abs(sp) < 1.0 - 1e-12:
+        pitch = math.asin(sp)
+        roll = math.atan2(r[2, 1], r[2, 2])
+        yaw = math.atan2(r[1, 0], r[0, 0])
+    else:  # gimbal lock: yaw and roll act about the same axis, put it all in roll
+        pitch = math.copysign(math.pi / 2, sp)
+        yaw = 0.0
+        roll = math.atan2(math.copysign(1.0, sp) * r[0, 1], r[1, 1])
+    rpy = (roll, pitch, yaw)
+    if not np.allclose(rpy_matrix(*rpy), r, atol=1e-12):  # pragma: no cover - guards the algebra
+        raise ValueError(f"cannot express rotation as rpy:\n{r}")
+    return rpy
+
+
+def _translation(x: float, y: float, z: float) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, 3] = (x, y, z)
+    return t
+
+
+def _matrix_from_pose(pos: Sequence[float], orn_xyzw: Sequence[float]) -> np.ndarray:
+    """4x4 transform from a position and a quaternion (x, y, z, w), in double precision."""
+    x, y, z, w = (float(v) for v in orn_xyzw)
+    n = x * x + y * y + z * z + w * w
+    s = 2.0 / n if n > 0 else 0.0
+    t = np.eye(4)
+    t[:3, :3] = [[1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
+                 [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
+                 [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)]]
+    t[:3, 3] = pos
+    return t
+
+
+def _cylinder_inertia(m: float, r: float, h: float) -> tuple[float, float, float]:
+    """Principal inertia (ixx, iyy, izz) of a solid cylinder along z, kg m^2."""
+    ixx = m * (3 * r * r + h * h) / 12.0
+    return ixx, ixx, 0.5 * m * r * r
+
+
+def _box_inertia(m: float, size: Sequence[float]) -> tuple[float, float, float]:
+    a, b, c = size
+    return m * (b * b + c * c) / 12.0, m * (a * a + c * c) / 12.0, m * (a * a + b * b) / 12.0
+
+
+# ---------------------------------------------------------------------------------------
+# URDF generation
+
+def _sub(parent: ET.Element, tag: str, **attrs: str) -> ET.Element:
+    return ET.SubElement(parent, tag, {k: v for k, v in attrs.items()})
+
+
+def _origin(parent: ET.Element, t: np.ndarray) -> None:
+    _sub(parent, "origin", xyz=_fmt3(t[:3, 3]), rpy=_fmt3(_rpy_from_matrix(t[:3, :3])))
+
+
+def _geometry(parent: ET.Element, kind: str, dims: dict[str, float]) -> None:
+    g = _sub(parent, "geometry")
+    if kind == "box":
+        _sub(g, "box", size=_fmt3(dims["size"]))
+    elif kind == "cylinder":
+        _sub(g, "cylinder", radius=_fmt(dims["radius"]), length=_fmt(dims["length"]))
+    elif kind == "sphere":
+        _sub(g, "sphere", radius=_fmt(dims["radius"]))
+    else:  # pragma: no cover
+        raise ValueError(kind)
+
+
+@dataclass
+class _Part:
+    """One holder link: its frame in the flange frame and its primitive shapes."""
+
+    name: str
+    frame: np.ndarray  # 4x4, flange frame
+    colour: str
+    shapes: list[tuple[str, dict, np.ndarray]]  # (kind, dims, 4x4 origin in the link frame)
+    collision: bool
+    mass_kg: float
+    com: np.ndarray  # (3,) link frame
+    inertia: tuple[float, float, float]  # principal, about com, link axes
+
+
+def _holder_parts(holder: HolderConfig, sample: SampleConfig) -> list[_Part]:
+    """The holder as primitive-shape links, from holder_frames (flange frame, m)."""
+    fr = holder_frames(holder, sample)
+    rg = holder.gripper_diameter_m / 2
+    ro, ri = holder.cylinder_outer_diameter_m / 2, holder.cylinder_inner_diameter_m / 2
+    h = holder.cylinder_height_m
+    t_plate = sample.plate_thickness_m
+    parts: list[_Part] = []
+
+    def rod(name: str, frame: np.ndarray, length: float, along_x: bool) -> _Part:
+        if along_x:  # a cylinder from the frame origin along +x
+            origin = _translation(length / 2, 0.0, 0.0)
+            origin[:3, :3] = rpy_matrix(0.0, math.pi / 2, 0.0)
+        else:  # along +z
+            origin = _translation(0.0, 0.0, length / 2)
+        return _Part(name, frame, "gripper", [("cylinder", {"radius": rg, "length": length}, origin)],
+                     True, 0.0, origin[:3, 3].copy(), (0.0, 0.0, 0.0))
+
+    if holder.gripper == "straight":
+        parts.append(rod("holder_gripper", np.eye(4), holder.gripper_length_m, along_x=False))
+    else:
+        parts.append(rod("holder_gripper_leg1", np.eye(4), holder.curved_leg1_m, along_x=False))
+        parts.append(rod("holder_gripper_leg2", fr["bend"], holder.curved_leg2_m, along_x=True))
+
+    cyl = fr["cylinder"]
+    parts.append(_Part("holder_cylinder", cyl, "cylinder",
+                       [("cylinder", {"radius": ro, "length": h}, _translation(0.0, 0.0, h / 2))],
+                       True, 0.0, np.array([0.0, 0.0, h / 2]), (0.0, 0.0, 0.0)))
+    pts = helix_points(holder)
+    rs = holder.sphere_diameter_m / 2
+    parts.append(_Part("holder_helix", cyl, "helix",
+                       [("sphere", {"radius": rs}, _translation(*p)) for p in pts],
+                       False, 0.0, pts.mean(axis=0), (0.0, 0.0, 0.0)))
+    plate = cyl @ _translation(0.0, 0.0, sample.plate_height_m - t_plate / 2)
+    parts.append(_Part("holder_plate", plate, "plate",
+                       [("cylinder", {"radius": ri, "length": t_plate}, np.eye(4))],
+                       True, 0.0, np.zeros(3), (0.0, 0.0, 0.0)))
+    parts.append(_Part("holder_sample", fr["sample_centre"], "sample",
+                       [("box", {"size": tuple(sample.size_m)}, np.eye(4))],
+                       True, 0.0, np.zeros(3), (0.0, 0.0, 0.0)))
+
+    # masses: holder.mass_kg split over the solid parts by volume (the tube counted as the
+    # annulus it is), the helix spheres as aluminium; inertias of the solid primitives.
+    volumes: dict[str, float] = {}
+    for p in parts:
+        kind, dims, _ = p.shapes[0]
+        if p.name == "holder_helix":
+            continue
+        if p.name == "holder_cylinder":
+            volumes[p.name] = math.pi * (ro * ro - ri * ri) * h
+        elif kind == "cylinder":
+            volumes[p.name] = math.pi * dims["radius"] ** 2 * dims["length"]
+        else:
+            volumes[p.name] = float(np.prod(dims["size"]))
+    total = sum(volumes.values())
+    for p in parts:
+        kind, dims, origin = p.shapes[0]
+        if p.name == "holder_helix":
+            p.mass_kg = max(len(pts) * _ALUMINIUM_DENSITY * 4.0 / 3.0 * math.pi * rs ** 3, _MIN_MASS_KG)
+            r2 = holder.helix_radius_m ** 2
+            span = holder.helix_z_end_m - holder.helix_z_start_m
+            inertia = (p.mass_kg * (r2 / 2 + span * span / 12), p.mass_kg * (r2 / 2 + span * span / 12),
+                       p.mass_kg * r2)
+        else:
+            p.mass_kg = max(holder.mass_kg * volumes[p.name] / total, _MIN_MASS_KG)
+            if p.name == "holder_cylinder":  # a thick-walled tube
+                r2 = ro * ro + ri * ri
+                inertia = (p.mass_kg * (3 * r2 + h * h) / 12, p.mass_kg * (3 * r2 + h * h) / 12, p.mass_kg * r2 / 2)
+            elif kind == "cylinder":
+                inertia = _cylinder_inertia(p.mass_kg, dims["radius"], dims["length"])
+                if not np.allclose(origin[:3, :3], np.eye(3)):  # rod along x: swap x and z
+                    inertia = (inertia[2], inertia[1], inertia[0])
+            else:
+                inertia = _box_inertia(p.mass_kg, dims["size"])
+        p.inertia = tuple(max(i, _MIN_INERTIA) for i in inertia)
+    return parts
+
+
+def _append_part(robot: ET.Element, part: _Part) -> None:
+    link = _sub(robot, "link", name=part.name)
+    inertial = _sub(link, "inertial")
+    _sub(inertial, "origin", xyz=_fmt3(part.com), rpy="0 0 0")
+    _sub(inertial, "mass", value=_fmt(part.mass_kg))
+    ixx, iyy, izz = part.inertia
+    _sub(inertial, "inertia", ixx=_fmt(ixx), ixy="0", ixz="0", iyy=_fmt(iyy), iyz="0", izz=_fmt(izz))
+    rgba = _COLOURS[part.colour]
+    for i, (kind, dims, origin) in enumerate(part.shapes):
+        vis = _sub(link, "visual")
+        _origin(vis, origin)
+        _geometry(vis, kind, dims)
+        mat = _sub(vis, "material", name=f"{part.name}_{i}")
+        _sub(mat, "color", rgba=_fmt3(rgba))
+        if part.collision:
+            col = _sub(link, "collision")
+            _origin(col, origin)
+            _geometry(col, kind, dims)
+    joint = _sub(robot, "joint", name=f"{part.name}_joint", type="fixed")
+    _origin(joint, part.frame)
+    _sub(joint, "parent", link="panda_link8")
+    _sub(joint, "child", link=part.name)
+
+
+def build_urdf(scenario: Scenario, path: str) -> None:
+    """Write the arm-with-holder URDF of ``scenario`` to ``path``.
+
+    pybullet_data's panda.urdf without hand, fingers and grasp target; joint1..7 limits
+    set to the official ones of ``scenario.robot.model`` (position limits and soft limits,
+    rad; velocity rad/s and effort Nm as well); absolute mesh paths; the holder as fixed
+    links on panda_link8 (primitive shapes only, frames from ``holder_frames``).
+    """
+    limits: JointLimits = limits_for(scenario.robot.model)
+    tree = ET.parse(PANDA_URDF)
+    robot = tree.getroot()
+    robot.set("name", "panda_ct")
+    urdf_dir = os.path.dirname(PANDA_URDF)
+
+    for el in list(robot):
+        if el.tag == "link" and el.get("name") in REMOVED_LINKS:
+            robot.remove(el)
+        elif el.tag == "joint":
+            parent, child = el.find("parent"), el.find("child")
+            if (parent is not None and parent.get("link") in REMOVED_LINKS) or \
+                    (child is not None and child.get("link") in REMOVED_LINKS):
+                robot.remove(el)
+
+    found = set()
+    for joint in robot.iter("joint"):
+        name = joint.get("name")
+        if name not in ARM_JOINTS:
+            continue
+        i = ARM_JOINTS.index(name)
+        found.add(name)
+        lim = joint.find("limit")
+        lim.set("lower", _fmt(limits.q_min[i]))
+        lim.set("upper", _fmt(limits.q_max[i]))
+        lim.set("velocity", _fmt(limits.dq_max[i]))
+        lim.set("effort", _fmt(limits.tau_max[i]))
+        sc = joint.find("safety_controller")
+        if sc is not None:
+            sc.set("soft_lower_limit", _fmt(limits.q_min[i]))
+            sc.set("soft_upper_limit", _fmt(limits.q_max[i]))
+    if found != set(ARM_JOINTS):  # pragma: no cover - a changed pybullet_data
+        raise RuntimeError(f"{PANDA_URDF}: joints missing: {sorted(set(ARM_JOINTS) - found)}")
+
+    for mesh in robot.iter("mesh"):
+        fn = mesh.get("filename", "")
+        if fn.startswith("package://"):
+            fn = fn[len("package://"):]
+        if not os.path.isabs(fn):
+            fn = os.path.normpath(os.path.join(urdf_dir, fn))
+        mesh.set("filename", fn)
+
+    for part in _holder_parts(scenario.holder, scenario.sample):
+        _append_part(robot, part)
+    ET.indent(tree)
+    tree.write(path, encoding="utf-8", xml_declaration=True)
+
+
+# ---------------------------------------------------------------------------------------
+# the lab
+
+class Lab:
+    """The lab in pybullet: the arm with its holder plus named obstacle bodies.
+
+    Attributes:
+        scenario: the scenario it was built from.
+        client: this lab's own ``BulletClient``.
+        arm_id: pybullet body id of the arm.
+        joint_indices: pybullet joint indices of J1..J7.
+        link_index: our link number (0 = base, 1..7, 8 = flange) -> pybullet link index
+            (-1 for the base).
+        holder_link_indices: pybullet link indices of the holder links (fixed on the flange).
+        urdf_path: the generated URDF (exists until ``close``).
+        obstacles: obstacle name -> pybullet body id: the static lab objects ``table``,
+            ``source_housing``, ``detector_housing``, ``floor``, ``wall_x_minus``,
+            ``wall_x_plus``, ``wall_y_minus``, ``wall_y_plus``, and anything added with
+            ``add_box``/``add_cylinder``.
+        version: bumped by every change of the obstacle set or of an obstacle's pose, so
+            callers can invalidate cached distances.
+        base_frame: (4, 4) lab-from-link0 transform of the robot base (from pybullet).
+    """
+
+    def __init__(self, scenario: Optional[Scenario] = None, gui: Optional[bool] = None) -> None:
+        """Build the lab of ``scenario`` (default: ``Scenario()``).
+
+        Args:
+            scenario: the scenario (lab geometry, holder, sample, robot model).
+            gui: True opens the pybullet GUI, False forces DIRECT; None (default) uses
+                ``scenario.sim.gui``.
+        """
+        self.scenario = scenario if scenario is not None else Scenario()
+        use_gui = self.scenario.sim.gui if gui is None else bool(gui)
+        self._closed = True
+        self._tmp = tempfile.TemporaryDirectory(prefix="hil_lab_")
+        self.client = BulletClient(connection_mode=pybullet.GUI if use_gui else pybullet.DIRECT)
+        self._closed = False
+        self.gui = use_gui
+        self.version = 0
+        self.obstacles: dict[str, int] = {}
+        c = self.client
+        if use_gui:
+            c.configureDebugVisualizer(c.COV_ENABLE_RENDERING, 0)
+
+        lab = self.scenario.lab
+        self.urdf_path = os.path.join(self._tmp.name, "panda_ct.urdf")
+        build_urdf(self.scenario, self.urdf_path)
+        yaw = math.radians(lab.robot_base_yaw_deg)
+        self.arm_id: int = c.loadURDF(self.urdf_path, basePosition=list(lab.robot_base_xyz_m),
+                                      baseOrientation=c.getQuaternionFromEuler((0.0, 0.0, yaw)),
+                                      useFixedBase=True, flags=pybullet.URDF_USE_IMPLICIT_CYLINDER)
+
+        by_link_name: dict[str, int] = {}
+        by_joint_name: dict[str, int] = {}
+        for j in range(c.getNumJoints(self.arm_id)):
+            info = c.getJointInfo(self.arm_id, j)
+            by_joint_name[info[1].decode()] = j
+            by_link_name[info[12].decode()] = j  # a joint's child link has the joint's index
+        self.joint_indices: tuple[int, ...] = tuple(by_joint_name[n] for n in ARM_JOINTS)
+        self.link_index: dict[int, int] = {0: -1}
+        for k in range(1, 9):
+            self.link_index[k] = by_link_name[f"panda_link{k}"]
+        self.holder_link_indices: tuple[int, ...] = tuple(
+            sorted(i for n, i in by_link_name.items() if n.startswith(HOLDER_PREFIX)))
+        self.holder_link_names: dict[str, int] = {
+            n: i for n, i in by_link_name.items() if n.startswith(HOLDER_PREFIX)}
+        # pybullet link index -> our number; holder links count as the flange (8)
+        self._ours: dict[int, int] = {v: k for k, v in self.link_index.items()}
+        for i in self.holder_link_indices:
+            self._ours[i] = FLANGE
+        self._frame_links = [self.link_index[k] for k in range(1, 9)]
+        self.base_frame = self._base_frame()
+
+        self._build_static()
+        if use_gui:
+            c.configureDebugVisualizer(c.COV_ENABLE_RENDERING, 1)
+            c.resetDebugVisualizerCamera(cameraDistance=2.2, cameraYaw=40.0, cameraPitch=-25.0,
+                                         cameraTargetPosition=[0.0, -0.2, -0.1])
+        self.set_joint_positions(np.radians(np.asarray(self.scenario.robot.home_deg, dtype=float)))
+
+    # ------------------------------------------------------------------ building
+    def _base_frame(self) -> np.ndarray:
+        """Lab-from-link0 transform: pybullet's base pose is its inertial frame; undo it
+        (in numpy: pybullet's own transform helpers work in single precision)."""
+        c = self.client
+        pos, orn = c.getBasePositionAndOrientation(self.arm_id)
+        dyn = c.getDynamicsInfo(self.arm_id, -1)
+        return _matrix_from_pose(pos, orn) @ np.linalg.inv(_matrix_from_pose(dyn[3], dyn[4]))
+
+    def _make_body(self, collision: int, visual: int, position_m: Sequence[float],
+                   orientation_xyzw: Sequence[float]) -> int:
+        return self.client.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=collision,
+                                           baseVisualShapeIndex=visual, basePosition=list(position_m),
+                                           baseOrientation=list(orientation_xyzw))
+
+    def _static_box(self, name: str, size_m: Sequence[float], centre_m: Sequence[float], colour: str) -> None:
+        half = [s / 2 for s in size_m]
+        self._add_box(name, half, centre_m, (0.0, 0.0, 0.0, 1.0), _COLOURS[colour])
+
+    def _build_static(self) -> None:
+        """The optical table, source and detector housings, hutch floor and walls."""
+        lab = self.scenario.lab
+        tx, ty, tt = lab.table_size_m
+        self._static_box("table", (tx, ty, tt),
+                         (lab.table_centre_xy_m[0], lab.table_centre_xy_m[1], lab.table_top_z_m - tt / 2), "table")
+        sx, sy, sz = lab.source_housing_size_m
+        face_x = -lab.source_to_isocentre_m - SOURCE_FACE_GAP_M
+        self._static_box("source_housing", (sx, sy, sz), (face_x - sx / 2, 0.0, 0.0), "source_housing")
+        m = lab.detector_housing_margin_m
+        dw = lab.detector_cols * lab.detector_pixel_pitch_m + 2 * m
+        dh = lab.detector_rows * lab.detector_pixel_pitch_m + 2 * m
+        dd = lab.detector_housing_depth_m
+        self._static_box("detector_housing", (dd, dw, dh), (lab.isocentre_to_detector_m + dd / 2, 0.0, 0.0),
+                         "detector_housing")
+        hx, hy, hz = lab.hutch_size_m
+        cx, cy = lab.hutch_centre_xy_m
+        w = lab.wall_thickness_m
+        z0 = lab.hutch_floor_z_m
+        self._static_box("floor", (hx + 2 * w, hy + 2 * w, w), (cx, cy, z0 - w / 2), "floor")
+        for sign, tag in ((-1, "minus"), (1, "plus")):
+            self._static_box(f"wall_x_{tag}", (w, hy + 2 * w, hz), (cx + sign * (hx + w) / 2, cy, z0 + hz / 2), "wall")
+            self._static_box(f"wall_y_{tag}", (hx, w, hz), (cx, cy + sign * (hy + w) / 2, z0 + hz / 2), "wall")
+
+    # ------------------------------------------------------------------ obstacles
+    def _check_new(self, name: str) -> None:
+        self._check_open()
+        if name in self.obstacles:
+            raise ValueError(f"obstacle {name!r} exists already")
+
+    def _add_box(self, name: str, half_extents_m: Sequence[float], position_m: Sequence[float],
+                 orientation_xyzw: Sequence[float], rgba: Sequence[float]) -> int:
+        self._check_new(name)
+        c = self.client
+        half = [float(v) for v in half_extents_m]
+        col = c.createCollisionShape(c.GEOM_BOX, halfExtents=half)
+        vis = c.createVisualShape(c.GEOM_BOX, halfExtents=half, rgbaColor=list(rgba))
+        body = self._make_body(col, vis, position_m, orientation_xyzw)
+        self.obstacles[name] = body
+        self.version += 1
+        return body
+
+    def add_box(self, name: str, half_extents_m: Sequence[float], position_m: Sequence[float],
+                orientation_xyzw: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
+                rgba: Sequence[float] = _COLOURS["user"]) -> int:
+        """Add a static box obstacle; returns its body id.
+
+        Args:
+            name: unique obstacle name (ValueError if taken).
+            half_extents_m: (3,) half sizes along the box axes, m.
+            position_m: (3,) box centre, m, lab frame.
+            orientation_xyzw: box orientation quaternion (x, y, z, w), lab frame.
+            rgba: display colour.
+        """
+        return self._add_box(name, half_extents_m, position_m, orientation_xyzw, rgba)
+
+    def add_cylinder(self, name: str, radius_m: float, length_m: float, position_m: Sequence[float],
+                     orientation_xyzw: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
+                     rgba: Sequence[float] = _COLOURS["user"]) -> int:
+        """Add a static cylinder obstacle (e.g. a thin rod); returns its body id.
+
+        Args:
+            name: unique obstacle name (ValueError if taken).
+            radius_m: radius, m.
+            length_m: length along the cylinder's local z axis, m.
+            position_m: (3,) cylinder centre (mid-length on the axis), m, lab frame.
+            orientation_xyzw: orientation quaternion (x, y, z, w) of the local frame, lab frame.
+            rgba: display colour.
+        """
+        self._check_new(name)
+        c = self.client
+        col = c.createCollisionShape(c.GEOM_CYLINDER, radius=float(radius_m), height=float(length_m))
+        vis = c.createVisualShape(c.GEOM_CYLINDER, radius=float(radius_m), length=float(length_m),
+                                  rgbaColor=list(rgba))
+        body = self._make_body(col, vis, position_m, orientation_xyzw)
+        self.obstacles[name] = body
+        self.version += 1
+        return body
+
+    def _body(self, name: str) -> int:
+        self._check_open()
+        try:
+            return self.obstacles[name]
+        except KeyError:
+            raise KeyError(f"no obstacle {name!r}; have: {', '.join(self.obstacles)}") from None
+
+    def move_body(self, name: str, position_m: Sequence[float],
+                  orientation_xyzw: Sequence[float] = (0.0, 0.0, 0.0, 1.0)) -> None:
+        """Put obstacle ``name`` at a new pose (centre position m, quaternion xyzw; lab frame)."""
+        self.client.resetBasePositionAndOrientation(self._body(name), list(position_m), list(orientation_xyzw))
+        self.version += 1
+
+    def remove_body(self, name: str) -> None:
+        """Remove obstacle ``name`` from the lab (any obstacle, static ones included)."""
+        body = self._body(name)
+        self.client.removeBody(body)
+        del self.obstacles[name]
+        self.version += 1
+
+    # ------------------------------------------------------------------ the arm
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("this Lab is closed")
+
+    def set_joint_positions(self, q: Sequence[float]) -> None:
+        """Set J1..J7 to ``q`` (7,), rad, instantly (zero velocity); no limit check."""
+        self._check_open()
+        q = np.asarray(q, dtype=float).reshape(-1)
+        if q.shape != (7,):
+            raise ValueError(f"expected 7 joint positions, got shape {q.shape}")
+        self.client.resetJointStatesMultiDof(self.arm_id, list(self.joint_indices), [[float(v)] for v in q])
+
+    def joint_positions(self) -> np.ndarray:
+        """The current J1..J7 positions, rad, (7,)."""
+        self._check_open()
+        return np.array([s[0] for s in self.client.getJointStates(self.arm_id, list(self.joint_indices))])
+
+    def link_frames(self, q: Optional[Sequence[float]] = None) -> np.ndarray:
+        """Lab-frame URDF link frames of link0..link7 and the flange, from pybullet.
+
+        Args:
+            q: (7,) joint positions, rad; None keeps the current ones.
+        Returns:
+            (9, 4, 4) lab-from-link transforms; frame k = link k, 8 = flange (panda_link8).
+            pybullet reports link states in single precision: frames 1..8 agree with
+            ``drivers.robot_model.forward_kinematics`` to about 1e-7 m / 1e-7 rad.
+        """
+        if q is not None:
+            self.set_joint_positions(q)
+        self._check_open()
+        states = self.client.getLinkStates(self.arm_id, self._frame_links, computeForwardKinematics=1)
+        out = np.empty((9, 4, 4))
+        out[0] = self.base_frame
+        for k, s in enumerate(states, start=1):
+            out[k] = _matrix_from_pose(s[4], s[5])
+        return out
+
+    def holder_link_frame(self, name: str, q: Optional[Sequence[float]] = None) -> np.ndarray:
+        """Lab-frame URDF frame (4, 4) of holder link ``name`` (e.g. ``holder_sample``, whose
+        frame is holder_frames' ``sample_centre``) at ``q`` (rad; None: current)."""
+        if q is not None:
+            self.set_joint_positions(q)
+        self._check_open()
+        s = self.client.getLinkState(self.arm_id, self.holder_link_names[name], computeForwardKinematics=1)
+        return _matrix_from_pose(s[4], s[5])
+
+    def _closest(self, max_distance_m: float):
+        c = self.client
+        for name, body in self.obstacles.items():
+            for pt in c.getClosestPoints(bodyA=self.arm_id, bodyB=body, distance=max_distance_m):
+                k = self._ours.get(pt[3], 0)
+                if k == 0:  # the base stands on the table: ignored
+                    continue
+                yield name, k, pt
+
+    def arm_obstacle_distances(self, q: Sequence[float], max_distance_m: float) -> np.ndarray:
+        """Smallest signed distance of each link to any obstacle, capped.
+
+        Args:
+            q: (7,) joint positions, rad (the arm is left there).
+            max_distance_m: cap and search radius, m (> 0 recommended).
+        Returns:
+            (9,) distances, m; index k = link k for 1..7, 8 = flange and holder together;
+            negative = penetration depth; index 0 (the base) is +inf, it is never checked.
+        """
+        self.set_joint_positions(q)
+        cap = float(max_distance_m)
+        out = np.full(9, cap)
+        out[0] = np.inf
+        for _, k, pt in self._closest(cap):
+            if pt[8] < out[k]:
+                out[k] = pt[8]
+        return out
+
+    def arm_contacts(self, q: Sequence[float]) -> list[Contact]:
+        """Every penetrating closest point between the arm (links 1..7, 8 = flange and
+        holder) and the obstacles at ``q`` (rad; the arm is left there). The base is ignored."""
+        self.set_joint_positions(q)
+        out: list[Contact] = []
+        for name, k, pt in self._closest(0.0):
+            d = pt[8]
+            if d >= 0.0:
+                continue
+            point = np.array(pt[5], dtype=float)
+            normal = np.array(pt[7], dtype=float)
+            n = np.linalg.norm(normal)
+            if n > 0:
+                normal /= n
+            point.setflags(write=False)
+            normal.setflags(write=False)
+            out.append(Contact(link=k, point_on_arm_m=point, normal=normal, penetration_m=-float(d), obstacle=name))
+        return out
+
+    # ------------------------------------------------------------------ life cycle
+    @property
+    def closed(self) -> bool:
+        """True once ``close`` has run."""
+        return self._closed
+
+    def close(self) -> None:
+        """Disconnect the pybullet client and delete the URDF directory; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.client.disconnect()
+        except pybullet.error:  # pragma: no cover - already gone (e.g. GUI window closed)
+            pass
+        self._tmp.cleanup()
+
+    def __enter__(self) -> "Lab":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort at interpreter exit
+        try:
+            self.close()
+        except Exception:
+            pass
