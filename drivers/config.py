@@ -56,7 +56,7 @@ class LabConfig:
     table_centre_xy_m: tuple[float, ...] = _f((0.0, -0.35), "m", "table centre in the lab frame (x, y)",
                                               -10.0, 10.0, length=2)
     table_top_z_m: float = _f(-0.40, "m", "height of the table surface (the isocentre is z=0)", -3.0, 0.0)
-    hutch_size_m: tuple[float, ...] = _f((2.9, 1.6, 2.0), "m", "inner size of the hutch (x, y, z)",
+    hutch_size_m: tuple[float, ...] = _f((3.1, 1.6, 2.0), "m", "inner size of the hutch (x, y, z)",
                                          0.5, 20.0, length=3)
     hutch_centre_xy_m: tuple[float, ...] = _f((-0.25, -0.2), "m", "hutch centre in the lab frame (x, y)",
                                               -10.0, 10.0, length=2)
@@ -421,7 +421,9 @@ def check_geometry(s: Scenario) -> list[str]:
         p.append(f"lab.robot_base_xyz_m = {list(base)}: the isocentre is {d:.3f} m from the shoulder, beyond the arm's "
                  f"reach of {ARM_REACH_M:.3f} m plus the holder's {d_flange:.3f} m: the sample cannot be reached")
     hx, hy = lab.hutch_centre_xy_m
-    for name, (x, y) in (("source", (-lab.source_to_isocentre_m, 0.0)), ("detector", (lab.isocentre_to_detector_m, 0.0)),
+    src_back = -lab.source_to_isocentre_m - 0.05 - lab.source_housing_size_m[0]
+    det_back = lab.isocentre_to_detector_m + lab.detector_housing_depth_m
+    for name, (x, y) in (("source housing", (src_back, 0.0)), ("detector housing", (det_back, 0.0)),
                          ("robot base", (base[0], base[1]))):
         if abs(x - hx) > lab.hutch_size_m[0] / 2 or abs(y - hy) > lab.hutch_size_m[1] / 2:
             p.append(f"lab.hutch_size_m = {list(lab.hutch_size_m)}: the {name} at ({x:.3f}, {y:.3f}) m is outside the "
