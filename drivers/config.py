@@ -156,7 +156,7 @@ class FaultConfig:
                    choices=("reflex", "lost_commands", "joint_offset", "external_force", "user_stop"))
     at_s: float = _f(-1.0, "s", "box time of the fault (-1: use motion/after_s)", -1.0, 1e7)
     motion: int = _f(-1, "", "0-based index of the motion the fault happens in (-1: use at_s)", -1, 10**7)
-    after_s: float = _f(0.0, "s", "time into that motion", 0.0, 1e5)
+    after_s: float = _f(0.0, "s", "time into that motion: the fault hits the command due then", 0.0, 1e5)
     reflex: str = _f("cartesian_reflex", "", "reflex kind: an error flag name (kind=reflex)")
     cycles: int = _f(0, "cycles", "commands lost (kind=lost_commands)", 0, 10**6)
     joint: int = _f(1, "", "joint 1..7 (kind=joint_offset)", 1, 7)

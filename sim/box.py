@@ -189,8 +189,9 @@ class ControllerBox:
     def _append_log(self, part: CycleLog) -> None:
         if not len(part):
             return
-        for name in ("time_s", "q", "dq", "q_c", "tau_ext", "mode"):
-            self._digest.update(np.ascontiguousarray(getattr(part, name)).tobytes())
+        # row by row, so the digest does not depend on how cycles were grouped into chunks
+        rows = np.column_stack([part.time_s, part.q, part.dq, part.q_c, part.tau_ext, part.mode.astype(float)])
+        self._digest.update(np.ascontiguousarray(rows).tobytes())
         if self.record:
             self._log_parts.append(part)
         self._tail = CycleLog.concat([self._tail, part]).tail(self.cfg.log_tail_cycles)
@@ -360,12 +361,12 @@ class ControllerBox:
             for r in range(n):
                 if miss[r]:
                     run += 1
+                    cmd[r] = 3 * hist[-1] - 3 * hist[-2] + hist[-3]  # constant acceleration
                     if run > cfg.bridge_cycles:
                         events.append((r, 1, "communication_constraints_violation",
                                        f"{run} consecutive commands missing (bridge {cfg.bridge_cycles})"))
-                        cmd[r:] = hist[-1]
+                        cmd[r + 1:] = cmd[r]
                         break
-                    cmd[r] = 3 * hist[-1] - 3 * hist[-2] + hist[-3]  # constant acceleration
                 else:
                     run = 0
                 hist = np.vstack([hist[1:], cmd[r]])
@@ -400,14 +401,17 @@ class ControllerBox:
             dev = np.abs(cmd[0] - self.q)
             if np.any(dev > cfg.start_pose_tolerance_rad):
                 jnt = int(np.argmax(dev))
-                events.append((0, 2, "joint_position_motion_generator_start_pose_invalid",
-                               f"first command differs from the measured position by {dev[jnt]:.5f} rad at joint "
-                               f"{jnt + 1} (tolerance {cfg.start_pose_tolerance_rad} rad)"))
-        first((cmd < lim.q_min) | (cmd > lim.q_max), "joint_motion_generator_position_limits_violation",
-              "commanded position (rad)", cmd, lim.q_min, lim.q_max, 3)
+                return self._abort(0, [(0, 2, "joint_position_motion_generator_start_pose_invalid",
+                                        f"first command differs from the measured position by {dev[jnt]:.5f} rad "
+                                        f"at joint {jnt + 1} (tolerance {cfg.start_pose_tolerance_rad} rad)")], c0)
+        cmd_out = (cmd < lim.q_min) | (cmd > lim.q_max)
+        first(cmd_out, "joint_motion_generator_position_limits_violation", "commanded position (rad)", cmd,
+              lim.q_min, lim.q_max, 3)
         meas = cmd + offsets
-        first((meas < lim.q_min) | (meas > lim.q_max), "joint_position_limits_violation", "measured position (rad)",
-              meas, lim.q_min, lim.q_max, 4)
+        # the measured position can leave the limits on its own only through an offset; a
+        # command beyond them is rejected before the arm gets there
+        first(((meas < lim.q_min) | (meas > lim.q_max)) & ~cmd_out.any(axis=1, keepdims=True),
+              "joint_position_limits_violation", "measured position (rad)", meas, lim.q_min, lim.q_max, 4)
         vmax, amax, jmax = lim.dq_max * tol, lim.ddq_max * tol, lim.dddq_max * tol
         first(np.abs(v) > vmax, "joint_motion_generator_velocity_limits_violation", "commanded velocity (rad/s)",
               v, -vmax, vmax, 5)
@@ -448,7 +452,7 @@ class ControllerBox:
                 for r in rows:
                     fr = frames[r]
                     point = fr[link][:3, 3]
-                    tau[r] += point_jacobian(fr, link, point) @ force
+                    tau[r] += point_jacobian(fr, link, point).T @ force
                     wrench[r, :3] += rb.T @ force
                     wrench[r, 3:] += rb.T @ np.cross(point - fr[8][:3, 3], force)
             self._forces = [fr for fr in self._forces if fr[1] > c0 + n]
@@ -501,11 +505,14 @@ class ControllerBox:
         stops = sorted((r, p, k, d) for r, p, k, d in events if p < 90 and r == e)
         if not stops:
             return None
-        # the motion ends at row e: the command of that row is not executed
+        return self._abort(e, stops, c0)
+
+    def _abort(self, e: int, stops: list, c0: int) -> MotionOutcome:
+        """End the motion at chunk row ``e`` (absolute cycle c0 + e) for the events ``stops``."""
+        # the command of row e is not executed
         names = sorted({k for _, _, k, _ in stops if k != "user_stop"}, key=lambda x: ERROR_INDEX[x])
         detail = "; ".join(f"{k}: {d}" for _, _, k, d in stops)
         t_fail = (c0 + e) * DT
-        self.cycle = c0 + e - 1
         if any(k == "user_stop" for _, _, k, _ in stops) and not names:
             nb = self._brake(RobotMode.USER_STOPPED)
             self.mode = RobotMode.USER_STOPPED

@@ -105,7 +105,7 @@ class ContactModel:
                 for c in self.lab.arm_contacts(q):
                     f = self.k * c.penetration_m * np.asarray(c.normal)
                     p = np.asarray(c.point_on_arm_m)
-                    tau[row] += point_jacobian(frames, c.link, p) @ f
+                    tau[row] += point_jacobian(frames, c.link, p).T @ f
                     wrench[row, :3] += rb.T @ f
                     wrench[row, 3:] += rb.T @ np.cross(p - flange, f)
                     touches.append((row, c.obstacle, float(c.penetration_m)))
