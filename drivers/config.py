@@ -12,6 +12,7 @@ reported at once in one ``ConfigError`` naming key, value and what is allowed.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import tomllib
 import typing
@@ -204,6 +205,9 @@ class Scenario:
 
 _SECTIONS = {f.name: f.type for f in dataclasses.fields(Scenario)}
 _HINTS_CACHE: dict[type, dict[str, Any]] = {}
+_FLOATS = tuple[float, ...]
+_FLOAT_ROWS = tuple[tuple[float, ...], ...]
+_FAULTS = tuple[FaultConfig, ...]
 
 
 def _hints(cls: type) -> dict[str, Any]:
@@ -212,18 +216,70 @@ def _hints(cls: type) -> dict[str, Any]:
     return _HINTS_CACHE[cls]
 
 
+def _num(v: Any) -> str:
+    """A bound as text: integers exactly (no 9.22337e+18 for 2**63 - 1), floats short."""
+    return str(v) if isinstance(v, int) else f"{v:g}"
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr`` of a user value, cut short so a huge table or list cannot flood the message."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _kind(value: Any) -> str:
+    """What a user value is, in TOML words."""
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int):
+        return "an integer"
+    if isinstance(value, float):
+        return "a float"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, (list, tuple)):
+        return f"a list of {len(value)}"
+    if isinstance(value, dict):
+        return "a table"
+    return type(value).__name__
+
+
+def _range_text(f: dataclasses.Field) -> str:
+    """``[lo, hi] unit`` (``(lo, hi]`` if lo_open), or "" when the field has no range."""
+    m = f.metadata
+    lo, hi = m.get("lo"), m.get("hi")
+    if lo is None or hi is None:
+        return ""
+    return f"{'(' if m.get('lo_open') else '['}{_num(lo)}, {_num(hi)}] {m.get('unit', '')}".strip()
+
+
 def _describe_allowed(f: dataclasses.Field, hint: Any) -> str:
+    """The allowed values, short (the key table's "meaning" column)."""
     m = f.metadata
     if m.get("choices"):
         return "one of " + ", ".join(repr(c) for c in m["choices"])
     parts = []
     if m.get("length"):
-        parts.append(f"{m['length']} numbers" if hint is not tuple[tuple[float, ...], ...]
+        parts.append(f"{m['length']} numbers" if hint != _FLOAT_ROWS
                      else f"a list of lists of {m['length']} numbers")
-    lo, hi = m.get("lo"), m.get("hi")
-    if lo is not None and hi is not None:
-        parts.append(f"{'(' if m.get('lo_open') else '['}{lo:g}, {hi:g}] {m.get('unit', '')}".strip())
+    rng = _range_text(f)
+    if rng:
+        parts.append(rng)
     return ", each in ".join(parts) if parts else _type_name(hint)
+
+
+def _expected(f: dataclasses.Field, hint: Any) -> str:
+    """The allowed values as a phrase: "a number in (0, 1]", "a list of 3 numbers, each in ..."."""
+    m = f.metadata
+    if m.get("choices"):
+        return "one of " + ", ".join(repr(c) for c in m["choices"])
+    rng = _range_text(f)
+    if hint in (_FLOATS, _FLOAT_ROWS):
+        n = m.get("length")
+        what = (f"a list of {n} numbers" if hint == _FLOATS
+                else f"a non-empty list of lists of {n} numbers")
+        return what + (f", each in {rng}" if rng else "")
+    return _type_name(hint) + (f" in {rng}" if rng else "")
 
 
 def _type_name(hint: Any) -> str:
@@ -231,21 +287,24 @@ def _type_name(hint: Any) -> str:
 
 
 def _check_number(key: str, value: Any, hint: type, f: dataclasses.Field, problems: list[str]) -> Any:
+    """Check one number (or bool); ``f``'s range applies. Returns the value, or None on a problem."""
+    rng = _range_text(f)
+    expected = _type_name(hint) + (f" in {rng}" if rng and hint is not bool else "")
     if hint is bool:
         if not isinstance(value, bool):
-            problems.append(f"{key} = {value!r}: wrong type, expected true or false")
+            problems.append(f"{key} = {_short(value)}: wrong type ({_kind(value)}), expected true or false")
             return None
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)) or (hint is int and not isinstance(value, int)):
-        problems.append(f"{key} = {value!r}: wrong type, expected {_type_name(hint)}")
+        problems.append(f"{key} = {_short(value)}: wrong type ({_kind(value)}), expected {expected}")
         return None
     if isinstance(value, float) and not math.isfinite(value):
-        problems.append(f"{key} = {value!r}: must be finite")
+        problems.append(f"{key} = {value!r}: not a finite number, expected {expected}")
         return None
     m = f.metadata
     lo, hi = m.get("lo"), m.get("hi")
     if lo is not None and (value < lo or (m.get("lo_open") and value == lo)) or hi is not None and value > hi:
-        problems.append(f"{key} = {value!r}: out of range, allowed {_describe_allowed(f, hint)}")
+        problems.append(f"{key} = {value!r}: out of range, allowed {rng}")
         return None
     return hint(value)
 
@@ -255,32 +314,51 @@ def _convert(key: str, value: Any, hint: Any, f: dataclasses.Field, problems: li
         return _check_number(key, value, hint, f, problems)
     if hint is str:
         if not isinstance(value, str):
-            problems.append(f"{key} = {value!r}: wrong type, expected a string")
+            problems.append(f"{key} = {_short(value)}: wrong type ({_kind(value)}), expected {_expected(f, hint)}")
             return None
         choices = f.metadata.get("choices")
         if choices and value not in choices:
-            problems.append(f"{key} = {value!r}: not allowed, expected {_describe_allowed(f, hint)}")
+            problems.append(f"{key} = {value!r}: not allowed, expected {_expected(f, hint)}")
             return None
         return value
-    if hint == tuple[float, ...]:
+    if hint == _FLOATS:
         n = f.metadata.get("length")
         if not isinstance(value, (list, tuple)) or (n and len(value) != n):
-            problems.append(f"{key} = {value!r}: expected a list of {n} numbers")
+            problems.append(f"{key} = {_short(value)}: wrong length or type ({_kind(value)}), "
+                            f"expected {_expected(f, hint)}")
             return None
         out = [_check_number(f"{key}[{i}]", v, float, f, problems) for i, v in enumerate(value)]
         return None if any(o is None for o in out) else tuple(out)
-    if hint == tuple[tuple[float, ...], ...]:
+    if hint == _FLOAT_ROWS:
         if not isinstance(value, (list, tuple)) or not value:
-            problems.append(f"{key} = {value!r}: expected a non-empty list of lists")
+            problems.append(f"{key} = {_short(value)}: wrong type ({_kind(value)}), expected {_expected(f, hint)}")
             return None
-        rows = [_convert(f"{key}[{i}]", row, tuple[float, ...], f, problems) for i, row in enumerate(value)]
+        if not any(isinstance(row, (list, tuple)) for row in value):  # a flat list: one problem, not one per item
+            problems.append(f"{key} = {_short(value)}: a flat list, expected {_expected(f, hint)} "
+                            "(one inner list per way-point)")
+            return None
+        rows = [_convert(f"{key}[{i}]", row, _FLOATS, f, problems) for i, row in enumerate(value)]
         return None if any(r is None for r in rows) else tuple(rows)
     raise TypeError(f"unsupported config type {hint} for {key}")  # a schema bug, not user input
 
 
+def _unknown_key(full: str, key: Any, value: Any, fields: typing.Iterable[str]) -> str:
+    names = sorted(fields)
+    close = difflib.get_close_matches(str(key), names, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return f"{full} = {_short(value, 60)}: unknown key{hint}, allowed keys here: {', '.join(names)}"
+
+
 def _build(cls: type, data: Any, prefix: str, problems: list[str]) -> Any:
     if not isinstance(data, dict):
-        problems.append(f"{prefix or 'top level'} = {data!r}: expected a table")
+        where = prefix.rstrip(".")
+        if not where:
+            problems.append(f"top level: got {_kind(data)}, expected a table of keys")
+        elif where.endswith("]"):
+            problems.append(f"{where} = {_short(data)}: wrong type ({_kind(data)}), expected a table "
+                            f"(a [[{where.split('[')[0]}]] entry)")
+        else:
+            problems.append(f"{where} = {_short(data)}: wrong type ({_kind(data)}), expected a table ([{where}])")
         return cls()
     hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -288,15 +366,15 @@ def _build(cls: type, data: Any, prefix: str, problems: list[str]) -> Any:
     for key, value in data.items():
         full = f"{prefix}{key}"
         if key not in fields:
-            allowed = ", ".join(sorted(fields))
-            problems.append(f"{full}: unknown key, allowed keys here: {allowed}")
+            problems.append(_unknown_key(full, key, value, fields))
             continue
         hint = hints[key]
         if dataclasses.is_dataclass(hint):
             kwargs[key] = _build(hint, value, f"{full}.", problems)
-        elif hint == tuple[FaultConfig, ...]:
-            if not isinstance(value, list):
-                problems.append(f"{full} = {value!r}: expected a list of [[faults]] tables")
+        elif hint == _FAULTS:
+            if not isinstance(value, (list, tuple)):
+                problems.append(f"{full} = {_short(value)}: wrong type ({_kind(value)}), "
+                                "expected a list of [[faults]] tables")
                 continue
             kwargs[key] = tuple(_build(FaultConfig, v, f"{full}[{i}].", problems) for i, v in enumerate(value))
         else:
@@ -306,40 +384,78 @@ def _build(cls: type, data: Any, prefix: str, problems: list[str]) -> Any:
     return cls(**kwargs)
 
 
+def _override_problem(dotted: str, value: Any) -> Optional[str]:
+    """Why ``--set dotted=value`` names no key of the schema, or None if it does."""
+    parts = dotted.split(".")
+    if any(not p for p in parts):
+        return f"--set {dotted}: empty part in the dotted key"
+    cls: Any = Scenario
+    for i, part in enumerate(parts):
+        here = ".".join(parts[:i + 1])
+        if not dataclasses.is_dataclass(cls):
+            return (f"--set {dotted}: {'.'.join(parts[:i])} is not a table, "
+                    f"so it has no key {part!r}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        if part not in fields:
+            if "[" in part and part.split("[")[0] in fields:
+                return (f"--set {dotted}: --set cannot index a list; give the whole list as a TOML value, "
+                        f"e.g. --set '{part.split('[')[0]}=[...]'")
+            return "--set " + _unknown_key(here, part, value, fields)
+        cls = _hints(cls)[part]
+        if cls == _FAULTS and i < len(parts) - 1:
+            return (f"--set {dotted}: {here} is a list of [[faults]] tables; --set cannot set a key inside one, "
+                    "give the whole list, e.g. --set 'faults=[{kind=\"reflex\", motion=1, after_s=0.2}]'")
+    return None
+
+
 def _set_dotted(data: dict, dotted: str, value: Any) -> None:
     parts = dotted.split(".")
     node = data
-    for p in parts[:-1]:
+    for i, p in enumerate(parts[:-1]):
         nxt = node.setdefault(p, {})
         if not isinstance(nxt, dict):
-            raise ConfigError([f"--set {dotted}: {p} is not a table"], "override")
+            raise ConfigError([f"--set {dotted}: {'.'.join(parts[:i + 1])} = {_short(nxt)} in the file "
+                               "is not a table"], "override")
         node = nxt
     node[parts[-1]] = value
 
 
 def parse_override(text: str) -> tuple[str, Any]:
     """Parse ``key=value`` with a TOML value; a bare word is taken as a string."""
-    if "=" not in text:
+    if not isinstance(text, str) or "=" not in text:
         raise ConfigError([f"--set {text!r}: expected key=value"], "override")
     key, raw = (s.strip() for s in text.split("=", 1))
+    key = ".".join(p.strip() for p in key.split("."))
     if not key:
         raise ConfigError([f"--set {text!r}: empty key"], "override")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
+    except tomllib.TOMLDecodeError as exc:
+        if raw[:1] in ("[", "{", '"', "'"):  # meant as a TOML list, table or string, but malformed
+            raise ConfigError([f"--set {key}={raw}: not a valid TOML value ({exc})"], "override") from None
         value = raw
     return key, value
 
 
 def scenario_from_dict(data: dict, overrides: tuple[str, ...] = (), source: str = "config") -> Scenario:
     """Build and validate a Scenario from parsed TOML plus ``key=value`` overrides."""
+    if isinstance(overrides, str):  # a single override passed bare
+        overrides = (overrides,)
+    problems: list[str] = []
     data = _deep_copy(data)
     for text in overrides:
-        key, value = parse_override(text)
-        _set_dotted(data, key, value)
-    problems: list[str] = []
+        try:
+            key, value = parse_override(text)
+            bad = _override_problem(key, value)
+            if bad:
+                problems.append(bad)
+            elif isinstance(data, dict):
+                _set_dotted(data, key, value)
+        except ConfigError as exc:
+            problems.extend(exc.problems)
+    n_override = len(problems)
     scenario = _build(Scenario, data, "", problems)
-    if not problems:
+    if len(problems) == n_override:  # cross-field checks only on values that are each valid
         problems.extend(check_geometry(scenario))
     if problems:
         raise ConfigError(problems, source)
@@ -350,13 +466,15 @@ def load_scenario(path: "str | Path", overrides: tuple[str, ...] = ()) -> Scenar
     """Load a TOML scenario file; raises ConfigError with every problem found."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
     except OSError as exc:
-        raise ConfigError([f"cannot read {path}: {exc.strerror}"], str(path)) from None
+        raise ConfigError([f"cannot read {path}: {exc.strerror or exc}"], str(path)) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError([f"{path} is not UTF-8 text (byte {exc.start}), a TOML file must be"], str(path)) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError([f"not valid TOML: {exc}"], str(path)) from None
+        raise ConfigError([f"{path}: not valid TOML: {exc}"], str(path)) from None
     return scenario_from_dict(data, overrides, str(path))
 
 
@@ -372,74 +490,124 @@ def _deep_copy(d: Any) -> Any:
 # cross-field checks (impossible geometry)
 
 def check_geometry(s: Scenario) -> list[str]:
-    """Problems no single key shows: geometry that cannot be built or reached."""
+    """Problems no single key shows: geometry that cannot be built or reached, unknown names.
+
+    Independent checks all run, so every problem is reported at once; only the reach check is
+    skipped while the holder or sample itself is impossible (its flange distance would be moot).
+    """
+    from drivers.errors import ERROR_INDEX, ERROR_NAMES
     from drivers.robot_model import ARM_REACH_M, holder_frames  # local: robot_model imports config
 
     p: list[str] = []
     h, smp, lab = s.holder, s.sample, s.lab
+
+    # the holder and the sample in it
+    r_in, r_out, r_s = h.cylinder_inner_diameter_m / 2, h.cylinder_outer_diameter_m / 2, h.sphere_diameter_m / 2
     if h.cylinder_inner_diameter_m >= h.cylinder_outer_diameter_m:
         p.append(f"holder.cylinder_inner_diameter_m = {h.cylinder_inner_diameter_m}: must be smaller than "
-                 f"holder.cylinder_outer_diameter_m = {h.cylinder_outer_diameter_m}")
-    r_in, r_out, r_s = h.cylinder_inner_diameter_m / 2, h.cylinder_outer_diameter_m / 2, h.sphere_diameter_m / 2
-    if not (r_in + r_s <= h.helix_radius_m <= r_out - r_s):
+                 f"holder.cylinder_outer_diameter_m = {h.cylinder_outer_diameter_m}, allowed "
+                 f"< {h.cylinder_outer_diameter_m} m")
+    elif not (r_in + r_s <= h.helix_radius_m <= r_out - r_s):  # (no wall at all: reported above)
         p.append(f"holder.helix_radius_m = {h.helix_radius_m}: the spheres must sit in the cylinder wall, allowed "
                  f"[{r_in + r_s:.4f}, {r_out - r_s:.4f}] m for the given diameters")
     if h.helix_z_end_m <= h.helix_z_start_m:
         p.append(f"holder.helix_z_end_m = {h.helix_z_end_m}: must be above holder.helix_z_start_m = {h.helix_z_start_m}")
-    if h.helix_z_end_m + r_s > h.cylinder_height_m or h.helix_z_start_m < r_s:
-        p.append(f"holder.helix_z_end_m = {h.helix_z_end_m}: the helix must fit in the cylinder, allowed "
-                 f"heights [{r_s:.4f}, {h.cylinder_height_m - r_s:.4f}] m")
+    if h.helix_z_start_m < r_s:
+        p.append(f"holder.helix_z_start_m = {h.helix_z_start_m}: the first sphere sticks out of the cylinder bottom, "
+                 f"allowed heights [{r_s:.4f}, {h.cylinder_height_m - r_s:.4f}] m")
+    if h.helix_z_end_m + r_s > h.cylinder_height_m:
+        p.append(f"holder.helix_z_end_m = {h.helix_z_end_m}: the last sphere sticks out of the cylinder top "
+                 f"(holder.cylinder_height_m = {h.cylinder_height_m}), allowed heights "
+                 f"[{r_s:.4f}, {h.cylinder_height_m - r_s:.4f}] m")
     top = smp.plate_height_m + smp.size_m[2]
     if smp.plate_height_m < smp.plate_thickness_m:
         p.append(f"sample.plate_height_m = {smp.plate_height_m}: must be at least the plate thickness "
-                 f"{smp.plate_thickness_m} m")
+                 f"sample.plate_thickness_m = {smp.plate_thickness_m} m")
     if top > h.cylinder_height_m:
         p.append(f"sample.size_m[2] = {smp.size_m[2]}: the sample on the plate at {smp.plate_height_m} m ends at "
-                 f"{top:.4f} m, above the cylinder top at holder.cylinder_height_m = {h.cylinder_height_m} m")
+                 f"{top:.4f} m, above the cylinder top at holder.cylinder_height_m = {h.cylinder_height_m} m; "
+                 f"allowed at most {h.cylinder_height_m - smp.plate_height_m:.4f} m")
     half_diag = 0.5 * math.hypot(smp.size_m[0], smp.size_m[1])
     if half_diag > r_in:
         p.append(f"sample.size_m = {list(smp.size_m)}: the sample footprint (diagonal {2 * half_diag:.4f} m) does "
-                 f"not fit the bore, holder.cylinder_inner_diameter_m = {h.cylinder_inner_diameter_m} m")
+                 f"not fit the bore, holder.cylinder_inner_diameter_m = {h.cylinder_inner_diameter_m} m; "
+                 f"allowed a diagonal of at most the bore")
+    holder_ok = not p
+
+    # the robot base on the table
     base = lab.robot_base_xyz_m
     if abs(base[2] - lab.table_top_z_m) > 1e-6:
         p.append(f"lab.robot_base_xyz_m[2] = {base[2]}: the base must stand on the table, "
-                 f"lab.table_top_z_m = {lab.table_top_z_m}")
+                 f"allowed only lab.table_top_z_m = {lab.table_top_z_m}")
     tx, ty = lab.table_centre_xy_m
     if abs(base[0] - tx) > lab.table_size_m[0] / 2 or abs(base[1] - ty) > lab.table_size_m[1] / 2:
-        p.append(f"lab.robot_base_xyz_m = {list(base)}: the base is off the table "
-                 f"(centre {list(lab.table_centre_xy_m)}, size {list(lab.table_size_m[:2])})")
+        p.append(f"lab.robot_base_xyz_m = {list(base)}: the base is off the table, allowed x in "
+                 f"[{tx - lab.table_size_m[0] / 2:.3f}, {tx + lab.table_size_m[0] / 2:.3f}] m and y in "
+                 f"[{ty - lab.table_size_m[1] / 2:.3f}, {ty + lab.table_size_m[1] / 2:.3f}] m "
+                 f"(lab.table_centre_xy_m = {list(lab.table_centre_xy_m)}, "
+                 f"lab.table_size_m = {list(lab.table_size_m)})")
     if lab.table_top_z_m >= 0.0:
-        p.append(f"lab.table_top_z_m = {lab.table_top_z_m}: the table must be below the isocentre (z=0)")
-    if p:
-        return p
-    # Reach: the sample centre sits at the isocentre; the flange is a fixed distance from it,
+        p.append(f"lab.table_top_z_m = {lab.table_top_z_m}: the table must be below the isocentre, allowed < 0 m (z=0)")
+
+    # reach: the sample centre sits at the isocentre; the flange is a fixed distance from it,
     # and the flange can be at most ARM_REACH_M from the shoulder (joint 2).
-    d_flange = float(math.dist((0, 0, 0), holder_frames(s.holder, s.sample)["sample_centre"][:3, 3]))
-    shoulder = (base[0], base[1], base[2] + 0.333)
-    d = math.dist(shoulder, (0.0, 0.0, 0.0))
-    if d > ARM_REACH_M + d_flange:
-        p.append(f"lab.robot_base_xyz_m = {list(base)}: the isocentre is {d:.3f} m from the shoulder, beyond the arm's "
-                 f"reach of {ARM_REACH_M:.3f} m plus the holder's {d_flange:.3f} m: the sample cannot be reached")
+    if holder_ok:
+        d_flange = float(math.dist((0, 0, 0), holder_frames(s.holder, s.sample)["sample_centre"][:3, 3]))
+        shoulder = (base[0], base[1], base[2] + 0.333)
+        d = math.dist(shoulder, (0.0, 0.0, 0.0))
+        if d > ARM_REACH_M + d_flange:
+            p.append(f"lab.robot_base_xyz_m = {list(base)}: the isocentre is {d:.3f} m from the shoulder, beyond the "
+                     f"arm's reach of {ARM_REACH_M:.3f} m plus the holder's {d_flange:.3f} m: the sample cannot be "
+                     f"reached; allowed a shoulder-isocentre distance of at most {ARM_REACH_M + d_flange:.3f} m")
+
+    # everything inside the hutch
     hx, hy = lab.hutch_centre_xy_m
-    src_back = -lab.source_to_isocentre_m - 0.05 - lab.source_housing_size_m[0]
-    det_back = lab.isocentre_to_detector_m + lab.detector_housing_depth_m
-    for name, (x, y) in (("source housing", (src_back, 0.0)), ("detector housing", (det_back, 0.0)),
-                         ("robot base", (base[0], base[1]))):
-        if abs(x - hx) > lab.hutch_size_m[0] / 2 or abs(y - hy) > lab.hutch_size_m[1] / 2:
-            p.append(f"lab.hutch_size_m = {list(lab.hutch_size_m)}: the {name} at ({x:.3f}, {y:.3f}) m is outside the "
-                     f"hutch centred at {list(lab.hutch_centre_xy_m)}")
-    if lab.hutch_floor_z_m >= lab.table_top_z_m - lab.table_size_m[2]:
-        p.append(f"lab.hutch_floor_z_m = {lab.hutch_floor_z_m}: must be below the table")
+    hsx, hsy, hsz = lab.hutch_size_m
+    x0, x1, y0, y1 = hx - hsx / 2, hx + hsx / 2, hy - hsy / 2, hy + hsy / 2
+    face_x = -lab.source_to_isocentre_m - 0.05
+    ssx, ssy, ssz = lab.source_housing_size_m
+    det_w = lab.detector_cols * lab.detector_pixel_pitch_m + 2 * lab.detector_housing_margin_m
+    det_h = lab.detector_rows * lab.detector_pixel_pitch_m + 2 * lab.detector_housing_margin_m
+    det_x0 = lab.isocentre_to_detector_m
+    det_x1 = det_x0 + lab.detector_housing_depth_m
+    footprints = (("source housing", (face_x - ssx, face_x, -ssy / 2, ssy / 2)),
+                  ("detector housing", (det_x0, det_x1, -det_w / 2, det_w / 2)),
+                  ("table", (tx - lab.table_size_m[0] / 2, tx + lab.table_size_m[0] / 2,
+                             ty - lab.table_size_m[1] / 2, ty + lab.table_size_m[1] / 2)),
+                  ("robot base", (base[0], base[0], base[1], base[1])))
+    for name, (a0, a1, b0, b1) in footprints:
+        if a0 < x0 - 1e-9 or a1 > x1 + 1e-9 or b0 < y0 - 1e-9 or b1 > y1 + 1e-9:
+            where = f"({a0:.3f}, {b0:.3f})" if (a0, b0) == (a1, b1) else \
+                f"(x {a0:.3f}..{a1:.3f}, y {b0:.3f}..{b1:.3f})"
+            p.append(f"lab.hutch_size_m = {list(lab.hutch_size_m)}: the {name} at {where} m is outside the hutch "
+                     f"centred at lab.hutch_centre_xy_m = {list(lab.hutch_centre_xy_m)}, which spans "
+                     f"x {x0:.3f}..{x1:.3f}, y {y0:.3f}..{y1:.3f} m")
+    table_bottom = lab.table_top_z_m - lab.table_size_m[2]
+    if lab.hutch_floor_z_m >= table_bottom:
+        p.append(f"lab.hutch_floor_z_m = {lab.hutch_floor_z_m}: must be below the table bottom at "
+                 f"z = {table_bottom:.3f} m (lab.table_top_z_m - lab.table_size_m[2])")
+    ceiling = lab.hutch_floor_z_m + hsz
+    for name, half_h in (("source housing", ssz / 2), ("detector housing", det_h / 2)):
+        if half_h > ceiling or -half_h < lab.hutch_floor_z_m:
+            p.append(f"lab.hutch_size_m[2] = {hsz}: the {name} (z {-half_h:.3f}..{half_h:.3f} m) does not fit "
+                     f"between the hutch floor at lab.hutch_floor_z_m = {lab.hutch_floor_z_m} m and the "
+                     f"ceiling at z = {ceiling:.3f} m")
+
+    # names
     if s.driver.arm not in ARM_DRIVERS:
         p.append(f"driver.arm = {s.driver.arm!r}: unknown arm driver, allowed: {', '.join(ARM_DRIVERS)}")
     for i, fc in enumerate(s.faults):
         key = f"faults[{i}]"
         if (fc.at_s < 0) == (fc.motion < 0):
-            p.append(f"{key}: give exactly one trigger, at_s >= 0 or motion >= 0 (got at_s={fc.at_s}, motion={fc.motion})")
-        if fc.kind == "reflex":
-            from drivers.errors import ERROR_INDEX
-            if fc.reflex not in ERROR_INDEX:
-                p.append(f"{key}.reflex = {fc.reflex!r}: not an error flag name of the box")
+            p.append(f"{key}: give exactly one trigger, at_s >= 0 or motion >= 0 (got at_s={fc.at_s}, "
+                     f"motion={fc.motion}; -1 means not set)")
+        if -1.0 < fc.at_s < 0.0:
+            p.append(f"{key}.at_s = {fc.at_s}: allowed -1 (not set) or a box time >= 0 s")
+        if fc.reflex not in ERROR_INDEX:
+            close = difflib.get_close_matches(fc.reflex, ERROR_NAMES, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            p.append(f"{key}.reflex = {fc.reflex!r}: not an error flag name of the box{hint}, allowed: "
+                     f"{', '.join(ERROR_NAMES)}")
         if fc.kind == "lost_commands" and fc.cycles < 1:
             p.append(f"{key}.cycles = {fc.cycles}: lost_commands needs at least 1 cycle")
     return p

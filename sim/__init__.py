@@ -1,1 +1,1 @@
-"""The pybullet simulation of the lab: the arm with its holder and the static lab objects."""
+"""The simulator: the pybullet lab, the emulated controller box and its collision models."""

@@ -428,7 +428,9 @@ class ControllerBox:
         # self-collision of the extrapolated command, on the rows before any earlier event
         if self.self_collision_enabled and e > 0:
             hz = cfg.self_collision_lookahead_s
-            q_ext = cmd[:e] + v[:e] * hz + 0.5 * a[:e] * hz * hz
+            # the current (measured) position carried forward with the commanded velocity
+            # and acceleration: where the arm is about to be
+            q_ext = meas[:e] + v[:e] * hz + 0.5 * a[:e] * hz * hz
             row, dist, pair = self.self_collision.first_collision(q_ext)
             if row >= 0:
                 events.append((row, 8, "self_collision_avoidance_violation",

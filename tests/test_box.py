@@ -158,7 +158,7 @@ def test_self_collision():
     # brute force: the first row whose extrapolated command collides
     v, a, _ = fd(rows, HOME)
     h = box.cfg.self_collision_lookahead_s
-    ext = rows + v * h + 0.5 * a * h * h
+    ext = rows + v * h + 0.5 * a * h * h  # no offsets here: measured = commanded
     ref = ControllerBox(scenario())
     first = next(k for k in range(len(rows)) if ref.self_collision.pair_distances(ext[k]).min() <= 0)
     assert out.consumed == first

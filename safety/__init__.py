@@ -1,0 +1,1 @@
+"""The depth-camera point-cloud collision monitor and its self-filter (issue 4)."""
