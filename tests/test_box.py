@@ -342,3 +342,20 @@ def test_same_seed_same_log_and_chunking_is_exact():
     assert d3 == d1 and e3 == e1  # one command at a time gives bit-identical state
     d4, _ = _scripted_run(6)
     assert d4 != d1  # the seed drives the recovery displacement
+
+
+def test_random_valid_full_speed_segments_never_trip_the_box():
+    """Ruckig-timed straight segments at the full limits (speed factor 1), clear of
+    self-collision along the line, pass every check: the box has no false positives."""
+    rng = np.random.default_rng(21)
+    box = ControllerBox(scenario())
+    probe = ControllerBox(scenario())
+    done = 0
+    while done < 25:
+        target = np.clip(box.q + rng.uniform(-1.2, 1.2, 7), LIM.q_min + 0.02, LIM.q_max - 0.02)
+        line = [box.q + t * (target - box.q) for t in np.linspace(0, 1, 40)]
+        if min(probe.self_collision.min_distance(c)[0] for c in line) < 0.03:
+            continue  # the look-ahead may legitimately see a near miss
+        out = run(box, segment(box.q, target, f=1.0))
+        assert out.status == "finished", out.detail
+        done += 1
