@@ -32,6 +32,7 @@ import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
 from drivers.config import HolderConfig, SampleConfig, Scenario
+from drivers.lab_geometry import static_boxes
 from drivers.robot_model import JointLimits, helix_points, holder_frames, limits_for, rpy_matrix
 
 #: The stock URDF the arm is generated from.
@@ -49,9 +50,6 @@ HOLDER_PREFIX = "holder_"
 #: Our link number of the flange; in results it also stands for the whole holder.
 FLANGE = 8
 
-#: Gap between the focal spot and the beam-side face of the source housing, m (see
-#: LabConfig.source_housing_size_m).
-SOURCE_FACE_GAP_M = 0.05
 
 _POM_DENSITY = 1410.0  # kg/m^3, only for the split of holder.mass_kg over the parts
 _ALUMINIUM_DENSITY = 2700.0  # kg/m^3, the helix spheres
@@ -449,27 +447,9 @@ class Lab:
 
     def _build_static(self) -> None:
         """The optical table, source and detector housings, hutch floor and walls."""
-        lab = self.scenario.lab
-        tx, ty, tt = lab.table_size_m
-        self._static_box("table", (tx, ty, tt),
-                         (lab.table_centre_xy_m[0], lab.table_centre_xy_m[1], lab.table_top_z_m - tt / 2), "table")
-        sx, sy, sz = lab.source_housing_size_m
-        face_x = -lab.source_to_isocentre_m - SOURCE_FACE_GAP_M
-        self._static_box("source_housing", (sx, sy, sz), (face_x - sx / 2, 0.0, 0.0), "source_housing")
-        m = lab.detector_housing_margin_m
-        dw = lab.detector_cols * lab.detector_pixel_pitch_m + 2 * m
-        dh = lab.detector_rows * lab.detector_pixel_pitch_m + 2 * m
-        dd = lab.detector_housing_depth_m
-        self._static_box("detector_housing", (dd, dw, dh), (lab.isocentre_to_detector_m + dd / 2, 0.0, 0.0),
-                         "detector_housing")
-        hx, hy, hz = lab.hutch_size_m
-        cx, cy = lab.hutch_centre_xy_m
-        w = lab.wall_thickness_m
-        z0 = lab.hutch_floor_z_m
-        self._static_box("floor", (hx + 2 * w, hy + 2 * w, w), (cx, cy, z0 - w / 2), "floor")
-        for sign, tag in ((-1, "minus"), (1, "plus")):
-            self._static_box(f"wall_x_{tag}", (w, hy + 2 * w, hz), (cx + sign * (hx + w) / 2, cy, z0 + hz / 2), "wall")
-            self._static_box(f"wall_y_{tag}", (hx, w, hz), (cx, cy + sign * (hy + w) / 2, z0 + hz / 2), "wall")
+        for box in static_boxes(self.scenario.lab):
+            colour = "wall" if box.name.startswith("wall") else box.name
+            self._static_box(box.name, box.size_m, box.centre_m, colour)
 
     # ------------------------------------------------------------------ obstacles
     def _check_new(self, name: str) -> None:
