@@ -74,7 +74,7 @@ class HolderConfig:
     gripper: str = _f("straight", "", "gripper part shape: straight, or curved (an L with a 90 deg bend)",
                       choices=("straight", "curved"))
     gripper_length_m: float = _f(0.070, "m", "straight part length (straight gripper)", 0.0, 0.5, lo_open=True)
-    curved_leg1_m: float = _f(0.050, "m", "curved gripper: leg along the flange axis", 0.0, 0.5, lo_open=True)
+    curved_leg1_m: float = _f(0.070, "m", "curved gripper: leg along the flange axis", 0.0, 0.5, lo_open=True)
     curved_leg2_m: float = _f(0.070, "m", "curved gripper: leg after the 90 deg bend", 0.0, 0.5, lo_open=True)
     gripper_diameter_m: float = _f(0.030, "m", "gripper part diameter", 0.005, 0.2)
     cylinder_height_m: float = _f(0.118, "m", "POM cylinder height", 0.01, 0.5)
@@ -183,6 +183,47 @@ class DemoConfig:
 
 
 @dataclass(frozen=True)
+class TrajectoryConfig:
+    kind: str = _f("spherical", "", "way-point set: spherical (HEALPix) or circular", choices=("spherical", "circular"))
+    n_side: int = _f(10, "", "HEALPix resolution; N_pix = 12 n_side^2 way-points (spherical)", 1, 64)
+    count: int = _f(0, "", "spherical: use this many way-points, an even subset of the finest grid with at "
+                    "least as many pixels (0: all 12 n_side^2)", 0, 50000)
+    circular_count: int = _f(900, "", "way-points on the circle (circular)", 2, 100000)
+    order: str = _f("optimised", "", "visiting order: healpix (ring order, as the paper) or optimised "
+                    "(shorter total motion time)", choices=("healpix", "optimised"))
+
+
+@dataclass(frozen=True)
+class PlanningConfig:
+    scene: str = _f("full", "", "planning scene: full (table, housings, walls, beam box), table_only (the "
+                    "paper's wide-hutch variant: only the table and the beam), table_only_no_beam (only the table)",
+                    choices=("full", "table_only", "table_only_no_beam"))
+    beam_size_m: tuple[float, ...] = _f((0.15, 0.15), "m",
+        "cross-section (y, z) of the beam box from source to detector that no arm link may enter (default: the holder cylinder's diagonal, so no link can hide the cylinder in any pose)", 0.0, 1.0, length=2)
+    link_padding_m: float = _f(0.01, "m", "padding of the arm's capsules against lab obstacles and the beam",
+                               0.0, 0.2)
+    self_collision_padding_m: float = _f(0.02, "m",
+        "padding of each capsule for self-collision in planning (above box.self_collision_margin_m keeps "
+        "plans clear of the box's reflex)", 0.0, 0.2)
+    ik_rolls: int = _f(12, "", "rolls about the beam axis tried per way-point (IK seeds)", 1, 360)
+    ik_candidates: int = _f(6, "", "diverse valid IK solutions kept per way-point", 1, 64)
+    check_step_rad: float = _f(0.01, "rad", "joint-space step at which straight segments are collision-checked",
+                               1e-4, 0.2)
+    verify_step_rad: float = _f(0.005, "rad", "step of the exact re-verification of every final path",
+                                1e-4, 0.2)
+    rrt_time_s: float = _f(0.5, "s", "OMPL RRTConnect time budget per segment", 0.01, 60.0)
+    workers: int = _f(2, "", "planning processes", 1, 64)
+    cache_dir: str = _f(".hil_cache", "", "directory of cached plans (relative to the working directory)")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    output_dir: str = _f("runs", "", "parent directory of run directories")
+    exposure_s: float = _f(1.0, "s", "exposure at each way-point (the sim clock skips it)", 0.0, 600.0)
+    max_recoveries: int = _f(50, "", "reflex recoveries allowed in one run before it aborts", 0, 100000)
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = _f("default", "", "scenario name")
     seed: int = _f(0, "", "seed of every random process of the run", 0, 2**63 - 1)
@@ -198,6 +239,9 @@ class Scenario:
     faults: tuple[FaultConfig, ...] = field(default=(), metadata={
         "unit": "", "doc": "fault schedule: a list of [[faults]] tables (see the faults.* keys)"})
     demo: DemoConfig = field(default_factory=DemoConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    planning: PlanningConfig = field(default_factory=PlanningConfig)
+    run: RunConfig = field(default_factory=RunConfig)
 
 
 # ---------------------------------------------------------------------------------------

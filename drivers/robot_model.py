@@ -221,3 +221,69 @@ def self_collision_pairs() -> tuple[tuple[int, int], ...]:
 def home_rad(scenario: "Scenario") -> np.ndarray:
     """The scenario's home configuration, rad."""
     return np.radians(np.array(scenario.robot.home_deg, dtype=float))
+
+
+def kinematic_urdf(scenario: "Scenario") -> str:
+    """A minimal URDF text of the arm with the holder frames, for kinematics (pinocchio).
+
+    Links ``panda_link0`` (the base, root) .. ``panda_link8`` (the flange); revolute joints
+    ``panda_joint1..7`` with the ``JOINT_ORIGINS``, axis z, and ``<limit>`` = the official
+    position, velocity and torque limits of ``limits_for(scenario.robot.model)`` (not the
+    0.0698 rad wider values of the stock URDF); fixed ``panda_joint8`` to the flange and
+    fixed joints to the frames ``holder_cylinder`` and ``sample_centre`` of
+    ``holder_frames`` on ``panda_link8``. The base pose in the lab is not in the file (the
+    root is link0): place it with ``base_transform``. No meshes, no collision geometry;
+    every arm link has a small placeholder inertial (0.1 kg, 1e-3 kg m^2), not for dynamics.
+    Lengths in m, angles in rad, numbers written with full double precision.
+    """
+    lim = limits_for(scenario.robot.model)
+    frames = holder_frames(scenario.holder, scenario.sample)
+
+    def num(v: float) -> str:
+        return repr(float(v)) if v != 0.0 else "0"
+
+    def vec(vs) -> str:
+        return " ".join(num(v) for v in vs)
+
+    def rpy_of(r: np.ndarray) -> tuple[float, float, float]:
+        # URDF rpy: R = Rz(yaw) Ry(pitch) Rx(roll); at pitch = +-pi/2 yaw is set to 0
+        if abs(r[2, 0]) < 1.0 - 1e-12:
+            return (math.atan2(r[2, 1], r[2, 2]), math.asin(-r[2, 0]), math.atan2(r[1, 0], r[0, 0]))
+        if r[2, 0] < 0.0:  # pitch +pi/2: R = [[0, s, c], [0, c, -s], [-1, 0, 0]]
+            return (math.atan2(r[0, 1], r[1, 1]), math.pi / 2, 0.0)
+        return (math.atan2(-r[0, 1], r[1, 1]), -math.pi / 2, 0.0)
+
+    def link(name: str, inertial: bool) -> str:
+        if not inertial:
+            return f'  <link name="{name}"/>'
+        return (f'  <link name="{name}">\n'
+                '    <inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="0.1"/>'
+                '<inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/></inertial>\n'
+                '  </link>')
+
+    def origin(xyz, rpy) -> str:
+        return f'<origin xyz="{vec(xyz)}" rpy="{vec(rpy)}"/>'
+
+    out = ['<?xml version="1.0"?>', f'<robot name="panda_ct_{scenario.robot.model}">']
+    out += [link(f"panda_link{k}", True) for k in range(9)]
+    for k in range(7):
+        xyz, rpy = JOINT_ORIGINS[k]
+        out.append(
+            f'  <joint name="panda_joint{k + 1}" type="revolute">\n'
+            f'    <parent link="panda_link{k}"/><child link="panda_link{k + 1}"/>\n'
+            f'    {origin(xyz, rpy)}<axis xyz="0 0 1"/>\n'
+            f'    <limit lower="{num(lim.q_min[k])}" upper="{num(lim.q_max[k])}" '
+            f'velocity="{num(lim.dq_max[k])}" effort="{num(lim.tau_max[k])}"/>\n'
+            '  </joint>')
+    xyz, rpy = JOINT_ORIGINS[7]
+    out.append('  <joint name="panda_joint8" type="fixed">\n'
+               '    <parent link="panda_link7"/><child link="panda_link8"/>\n'
+               f'    {origin(xyz, rpy)}\n  </joint>')
+    for name, key in (("holder_cylinder", "cylinder"), ("sample_centre", "sample_centre")):
+        t = frames[key]
+        out.append(link(name, False))
+        out.append(f'  <joint name="{name}_joint" type="fixed">\n'
+                   f'    <parent link="panda_link8"/><child link="{name}"/>\n'
+                   f'    {origin(t[:3, 3], rpy_of(t[:3, :3]))}\n  </joint>')
+    out.append("</robot>")
+    return "\n".join(out) + "\n"

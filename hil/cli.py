@@ -1,8 +1,15 @@
 """The ``hil`` command line.
 
-    hil run  [--config FILE] [--set key=value ...] [--gui]   the main job
-    hil demo [--config FILE] [--set key=value ...] [--gui]   the timed multi-segment demo
-    hil config check|show|keys [--config FILE] [--set ...]   validate, print, list keys
+    hil run [--config FILE] [--set key=value ...] [--resume [RUN_DIR]] [--gui]
+        the main job: plan the acquisition (or load it from the cache), execute it through
+        the arm driver, write the run directory (journal, plan, statistics, coverage map)
+    hil plan [--config FILE] [--set ...] [--no-cache]      plan only, print the summary
+    hil report RUN_DIR                                    tables and map of a run
+    hil reachability [--config FILE] [--set ...] [--out DIR]
+        the paper's reachability table: straight/curved x circular/spherical, plus the
+        two theoretical variants (planning only)
+    hil demo [--config FILE] [--set ...]                   the timed multi-segment demo motion
+    hil config check|show|keys [--config FILE] [--set ...] validate, print, list keys
 
 Exit codes: 0 success, 1 the arm or the run failed, 2 bad input (config, arguments).
 """
@@ -20,21 +27,37 @@ from drivers.errors import ArmError
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
 
 
+class UsageError(Exception):
+    """Bad command-line input (exit code 2)."""
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hil", description="Hardware-in-the-loop robotic X-ray CT")
     sub = p.add_subparsers(dest="command", required=True)
 
-    def scenario_args(sp: argparse.ArgumentParser) -> None:
+    def scenario_args(sp: argparse.ArgumentParser, gui: bool = True) -> None:
         sp.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="scenario TOML file")
         sp.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config key (TOML value), e.g. --set speed_factor=0.3")
-        sp.add_argument("--gui", action="store_true", help="open the pybullet GUI (sim driver)")
+        if gui:
+            sp.add_argument("--gui", action="store_true", help="open the pybullet GUI (sim driver)")
 
-    for name, text in (("run", "the main job (for now: the demo motion)"), ("demo", "the demo motion")):
-        scenario_args(sub.add_parser(name, help=text))
+    rp = sub.add_parser("run", help="plan if needed, then execute the acquisition (the main job)")
+    scenario_args(rp)
+    rp.add_argument("--resume", nargs="?", const="latest", default=None, metavar="RUN_DIR",
+                    help="continue a killed run (default: the newest run of this scenario)")
+    pp = sub.add_parser("plan", help="plan the acquisition (uses the cache)")
+    scenario_args(pp, gui=False)
+    pp.add_argument("--no-cache", action="store_true", help="replan even if a cached plan matches")
+    rep = sub.add_parser("report", help="statistics and coverage map of a run directory")
+    rep.add_argument("run_dir", type=Path)
+    rb = sub.add_parser("reachability", help="the paper's reachability table in one command")
+    scenario_args(rb, gui=False)
+    rb.add_argument("--out", type=Path, default=Path("reachability"), help="output directory")
+    scenario_args(sub.add_parser("demo", help="the timed multi-segment demo motion"))
     cp = sub.add_parser("config", help="validate or print a scenario, or list every key")
     cp.add_argument("action", choices=("check", "show", "keys"))
-    scenario_args(cp)
+    scenario_args(cp, gui=False)
     return p
 
 
@@ -67,6 +90,96 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0 if report.reached == report.segments else 1
 
 
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from hil.planner import plan_acquisition
+
+    scenario = _load(args)
+    res = plan_acquisition(scenario, use_cache=not args.no_cache)
+    p = res.plan
+    planned = sum(s == "planned" for s in p.status)
+    print(f"{'cached' if res.cached else 'new'} plan env {p.env_id[:12]} request {p.request_id[:12]}: "
+          f"{planned}/{len(p.status)} way-points planned, motion {sum(sum(x.durations_s) for x in p.pieces):.1f} s, "
+          f"{res.wall_s:.1f} s")
+    return 0
+
+
+def _latest_run(scenario: Scenario) -> Path:
+    runs = sorted(Path(scenario.run.output_dir).glob(f"{scenario.name}-*"), key=lambda d: d.stat().st_mtime)
+    runs = [d for d in runs if (d / "journal.jsonl").exists()]
+    if not runs:
+        raise UsageError(f"--resume: no run of scenario {scenario.name!r} under {scenario.run.output_dir}/")
+    return runs[-1]
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    import shutil
+
+    from drivers.factory import make_arm
+    from hil.acquisition import Acquisition, new_run_dir, write_scenario
+    from hil.plan_store import plan_path
+    from hil.planner import plan_acquisition
+    from hil.results import write_run_report
+
+    if args.resume:
+        first = _load(args)
+        run_dir = _latest_run(first) if args.resume == "latest" else Path(args.resume)
+        if not (run_dir / "scenario.toml").exists():
+            raise UsageError(f"--resume {run_dir}: not a run directory (no scenario.toml)")
+        scenario = load_scenario(run_dir / "scenario.toml")
+        print(f"resuming {run_dir}")
+    else:
+        scenario = _load(args)
+        run_dir = new_run_dir(scenario)
+        write_scenario(scenario, run_dir / "scenario.toml")
+    print(f"scenario {scenario.name!r}: {scenario.trajectory.kind} trajectory, {scenario.holder.gripper} gripper, "
+          f"driver {scenario.driver.arm}, run directory {run_dir}")
+    res = plan_acquisition(scenario)
+    plan = res.plan
+    shutil.copyfile(plan_path(Path(scenario.planning.cache_dir), plan.env_id, plan.request_id), run_dir / "plan.json")
+    planned = sum(s == "planned" for s in plan.status)
+    print(f"{'cached' if res.cached else 'new'} plan: {planned}/{len(plan.status)} way-points planned, "
+          f"motion {sum(sum(x.durations_s) for x in plan.pieces):.1f} s")
+    with make_arm(scenario) as arm:
+        try:
+            summary = Acquisition(scenario, plan, arm, run_dir).run(resume=bool(args.resume))
+        finally:
+            log = arm.event_log()
+            if log:
+                with open(run_dir / "box.log", "a") as f:
+                    f.write("\n".join(log) + "\n")
+    text = write_run_report(run_dir, scenario, plan)
+    print("\n" + text)
+    print(f"executed {summary.executed}/{summary.planned} planned way-points, {summary.failed} failed, "
+          f"{summary.reflexes} reflex(es); wrote {run_dir}/ (journal.jsonl, plan.json, report.txt, stats.csv, "
+          f"coverage.png, box.log)")
+    return 0 if summary.complete else 1
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from hil.plan_store import PlanFileError, load_plan_file
+    from hil.results import write_run_report
+
+    d = args.run_dir
+    if not (d / "scenario.toml").exists() or not (d / "plan.json").exists():
+        raise UsageError(f"{d}: not a run directory (needs scenario.toml and plan.json)")
+    scenario = load_scenario(d / "scenario.toml")
+    try:
+        plan = load_plan_file(d / "plan.json")
+    except PlanFileError as exc:
+        raise UsageError(f"{d}/plan.json: {exc}") from None
+    print(write_run_report(d, scenario, plan))
+    print(f"wrote {d}/report.txt, stats.csv, coverage.png")
+    return 0
+
+
+def _cmd_reachability(args: argparse.Namespace) -> int:
+    from hil.reachability import sweep
+
+    scenario = _load(args)
+    print(sweep(scenario, args.out))
+    return 0
+
+
 def _cmd_config(args: argparse.Namespace) -> int:
     if args.action == "keys":
         print(key_table_markdown())
@@ -81,20 +194,22 @@ def _cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "report": _cmd_report, "reachability": _cmd_reachability,
+            "demo": _cmd_demo, "config": _cmd_config}
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        if args.command in ("run", "demo"):
-            return _cmd_demo(args)
-        return _cmd_config(args)
-    except ConfigError as exc:
+        return COMMANDS[args.command](args)
+    except (ConfigError, UsageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except ArmError as exc:
         print(f"arm error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("interrupted; the journal keeps everything recorded so far (hil run --resume)", file=sys.stderr)
         return 130
 
 

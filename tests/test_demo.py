@@ -1,4 +1,4 @@
-"""The main job end to end: `hil run` on the shipped default config, through the CLI."""
+"""The demo motion end to end (`hil demo` on the shipped default config), and the driver factory."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_main_job_prints_box_log_with_reflex_recovery_and_remainder():
-    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(ROOT / "configs/default.toml")],
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--config", str(ROOT / "configs/default.toml")],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
@@ -35,7 +35,7 @@ def test_main_job_prints_box_log_with_reflex_recovery_and_remainder():
 
 
 def test_main_job_without_faults_has_no_reflex():
-    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--set", "faults=[]"],
+    proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--set", "faults=[]"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "Reflex" not in proc.stdout and "reached 6/6 way-points, 0 reflex(es)" in proc.stdout

@@ -1,0 +1,215 @@
+"""Execute a planned acquisition through the arm driver, with a journal that survives kills.
+
+At every reached way-point the arm stops and an exposure is recorded. When the box raises a
+reflex on the way to way-point j: automatic error recovery, a planned move to the homing
+configuration (``robot.home_deg``), an exposure there flagged not for use, and j recorded as
+failed; the run then plans from homing to the next scheduled way-point, where the original
+plan resumes (the paper's recovery).
+
+Journal records (``journal.jsonl`` in the run directory, one JSON object per line):
+
+- ``start``: scenario name, env_id, request_id, plan file, resumed (bool), box time.
+- ``exposure``: ``waypoint`` (index into the plan's way-points, -1 for homing), ``homing``
+  (bool), ``use`` (false for homing exposures), ``time_s`` (box time), ``q_cmd`` (planned
+  joint configuration, rad), ``q_meas`` (measured, rad), ``sensor_pose`` (4x4 lab-frame pose
+  of the sample centre from the measured joints), ``direction`` (view direction, sample frame).
+- ``reflex``: ``waypoint`` being approached, ``errors`` (flag names), ``time_s``, ``detail``.
+- ``recovery``: ``q_after`` (rad), ``time_s``.
+- ``failed``: ``waypoint`` not imaged because of a reflex (or no path back into the plan).
+- ``done``: counts; a run with ``done`` is complete.
+
+Each way-point gets exactly one ``exposure`` (with use=true) or one ``failed`` record, even
+across kills and ``--resume``: a way-point already recorded is never visited again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import tomli_w
+
+from drivers.base import ArmDriver
+from drivers.config import Scenario
+from drivers.errors import ArmError, MotionAborted
+from drivers.robot_model import home_rad, limits_for
+from drivers.trajectory import JointTrajectory
+from hil.journal import Journal, read_journal
+from hil.plan_store import Plan
+from hil.progress import Progress
+from hil.timing import time_path
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """Counts of a run: planned way-points, executed (imaged), failed, reflexes."""
+
+    run_dir: Path
+    planned: int
+    executed: int
+    failed: int
+    reflexes: int
+    complete: bool
+
+
+def new_run_dir(scenario: Scenario) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path(scenario.run.output_dir) / f"{scenario.name}-{stamp}"
+    d, k = base, 1
+    while d.exists():
+        d = Path(f"{base}-{k}")
+        k += 1
+    d.mkdir(parents=True)
+    return d
+
+
+def write_scenario(scenario: Scenario, path: Path) -> None:
+    """The effective scenario (after --set overrides) as TOML, so a resume uses the same."""
+    path.write_text(tomli_w.dumps(_tomlable(dataclasses.asdict(scenario))))
+
+
+def _tomlable(obj):
+    if isinstance(obj, dict):
+        return {k: _tomlable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_tomlable(v) for v in obj]
+    return obj
+
+
+def recorded_waypoints(records: list[dict]) -> set[int]:
+    """Way-points that already have their exposure or failure record."""
+    done = set()
+    for r in records:
+        if r["type"] == "exposure" and not r.get("homing") and r.get("use"):
+            done.add(int(r["waypoint"]))
+        elif r["type"] == "failed":
+            done.add(int(r["waypoint"]))
+    return done
+
+
+class Acquisition:
+    """Runs ``plan`` on ``arm``, journaling into ``run_dir``.
+
+    Args:
+        scenario, plan: the run's scenario and its plan.
+        arm: any ArmDriver (sim or real: this class cannot tell).
+        run_dir: the run directory (journal.jsonl is appended to).
+        scene: the planning scene for live plans (recovery, resume); built if None.
+    """
+
+    def __init__(self, scenario: Scenario, plan: Plan, arm: ArmDriver, run_dir: Path, scene=None,
+                 log: Log = print, progress: bool = True):
+        from hil.ik import ArmKinematics
+        from hil.scene import PlanningScene
+
+        self.scenario, self.plan, self.arm, self.run_dir = scenario, plan, arm, Path(run_dir)
+        self.scene = scene or PlanningScene(scenario)
+        self.kin = ArmKinematics(scenario)
+        self.limits = limits_for(scenario.robot.model)
+        self.home = home_rad(scenario)
+        self.log, self.progress = log, progress
+        self._live_seed = scenario.seed * 7919 + 17
+
+    # -------------------------------------------------------------- motions
+    def _move(self, path: np.ndarray) -> None:
+        """Time ``path`` piece by piece and execute it (raises MotionAborted on a reflex)."""
+        traj = time_path(path, self.limits, self.scenario.speed_factor)
+        self.arm.execute(traj)
+
+    def _live_path(self, q0: np.ndarray, q1: np.ndarray) -> Optional[np.ndarray]:
+        from hil.segments import plan_segment
+
+        self._live_seed += 1
+        sp = plan_segment(self.scene, q0, q1, self.scenario.planning, self._live_seed)
+        return None if sp is None else sp.waypoints
+
+    def _expose(self, journal: Journal, waypoint: int, homing: bool) -> None:
+        self.arm.wait(self.scenario.run.exposure_s)
+        st = self.arm.read_state()
+        q_cmd = self.home if homing else self.plan.q[waypoint]
+        journal.write("exposure", waypoint=waypoint, homing=homing, use=not homing, time_s=st.time_s,
+                      q_cmd=q_cmd, q_meas=st.q, sensor_pose=self.kin.sample_pose(st.q),
+                      direction=(self.plan.directions[waypoint] if waypoint >= 0 else [np.nan] * 3))
+
+    def _recover(self, journal: Journal, waypoint: int, exc: MotionAborted) -> None:
+        journal.write("reflex", waypoint=waypoint, errors=list(exc.errors.names), time_s=exc.time_s,
+                      detail=exc.detail)
+        self.log(f"  reflex on the way to way-point {waypoint}: {exc.errors} ({exc.detail})")
+        for attempt in range(3):
+            self.arm.automatic_error_recovery()
+            st = self.arm.read_state()
+            journal.write("recovery", q_after=st.q, time_s=st.time_s)
+            path = self._live_path(st.q, self.home)
+            if path is None:
+                raise ArmError(f"no collision-free path from the recovered pose {np.round(st.q, 4).tolist()} "
+                               f"to homing; stopping the run")
+            try:
+                self._move(path)
+            except MotionAborted as again:
+                journal.write("reflex", waypoint=-1, errors=list(again.errors.names), time_s=again.time_s,
+                              detail=again.detail)
+                continue
+            self._expose(journal, -1, homing=True)
+            journal.write("failed", waypoint=waypoint, reason="reflex")
+            return
+        raise ArmError("three reflexes in a row on the way to homing; stopping the run")
+
+    # -------------------------------------------------------------- the run
+    def run(self, resume: bool = False) -> RunSummary:
+        journal_path = self.run_dir / "journal.jsonl"
+        records = read_journal(journal_path)
+        done = recorded_waypoints(records)
+        plan = self.plan
+        order = [int(i) for i in plan.order]
+        reflexes = sum(1 for r in records if r["type"] == "reflex")
+        todo = [k for k, i in enumerate(order) if i not in done]
+        with Journal(journal_path) as journal:
+            journal.write("start", scenario=self.scenario.name, env_id=plan.env_id, request_id=plan.request_id,
+                          resumed=resume, remaining=len(todo), time_s=self.arm.read_state().time_s)
+            on_plan = False  # is the arm where the plan's next piece starts?
+            prev_k = None
+            with Progress("run", len(todo), self.progress) as bar:
+                for k in todo:
+                    wp = order[k]
+                    piece = plan.pieces[k]
+                    q_now = self.arm.read_state().q
+                    if on_plan and prev_k == k - 1:
+                        path = piece.waypoints
+                    elif k == 0 and np.allclose(q_now, plan.start_q, atol=1e-9):
+                        path = piece.waypoints
+                    else:  # after a recovery or on resume: plan into the original plan
+                        path = self._live_path(q_now, plan.q[wp])
+                        if path is None:
+                            journal.write("failed", waypoint=wp, reason="no path from the current pose")
+                            self.log(f"  way-point {wp}: no path from the current pose; skipped")
+                            on_plan = False
+                            bar.update()
+                            continue
+                    try:
+                        self._move(path)
+                    except MotionAborted as exc:
+                        reflexes += 1
+                        if reflexes > self.scenario.run.max_recoveries:
+                            raise ArmError(f"more than run.max_recoveries = {self.scenario.run.max_recoveries} "
+                                           f"reflexes; stopping the run") from exc
+                        self._recover(journal, wp, exc)
+                        on_plan = False
+                        bar.update()
+                        continue
+                    self._expose(journal, wp, homing=False)
+                    on_plan, prev_k = True, k
+                    bar.update()
+            records = read_journal(journal_path)
+            done = recorded_waypoints(records)
+            executed = sum(1 for r in records if r["type"] == "exposure" and r.get("use"))
+            failed = sum(1 for r in records if r["type"] == "failed")
+            complete = all(i in done for i in order)
+            journal.write("done", planned=len(order), executed=executed, failed=failed, reflexes=reflexes)
+        return RunSummary(self.run_dir, len(order), executed, failed, reflexes, complete)

@@ -1,0 +1,237 @@
+"""Plan an acquisition: way-points, IK candidates, order, candidate choice, segments, timing.
+
+1. Way-points from the trajectory config (``hil.sampling``).
+2. For every way-point, diverse IK candidates that are valid in the planning scene
+   (``hil.ik`` + ``hil.scene``); none means ``unreachable_ik``. Worker processes take
+   contiguous runs of way-points, each seeded by its predecessor's solutions.
+3. The visiting order: the HEALPix (ring) order, or an optimised tour (``hil.ordering``).
+4. One candidate per way-point by dynamic programming on the estimated motion time.
+5. A collision-free path from each way-point to the next (``hil.segments``: the straight
+   joint line, else RRTConnect, verified). When i+1 cannot be reached from i, the other
+   candidates of i+1 are tried; failing those, i+1 is marked ``unreachable_path`` and i is
+   connected to i+2, as in the paper.
+6. Every straight piece of every path is timed with Ruckig (``hil.timing``).
+
+The plan is cached under the environment and request identifiers (``hil.plan_store``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from drivers.config import Scenario
+from drivers.robot_model import home_rad, limits_for
+from hil.identifiers import environment_id, request_id
+from hil.ordering import choose_candidates, optimised_order
+from hil.plan_store import Piece, Plan, load_plan, save_plan
+from hil.progress import Progress
+from hil.sampling import sample_waypoints
+from hil.timing import time_path_segments
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """A plan and how it was obtained: ``cached`` (loaded from the cache), wall times (s)."""
+
+    plan: Plan
+    cached: bool
+    wall_s: float
+    timings: dict
+
+
+# ---------------------------------------------------------------------------------------
+# worker processes: each builds its own kinematics and scene once
+
+_WORKER: dict = {}
+
+
+def _worker_objects(scenario: Scenario):
+    from hil.ik import ArmKinematics
+    from hil.scene import PlanningScene
+
+    key = id(scenario)
+    if _WORKER.get("key") != key:
+        _WORKER.clear()
+        _WORKER.update(key=key, kin=ArmKinematics(scenario), scene=PlanningScene(scenario))
+    return _WORKER["kin"], _WORKER["scene"]
+
+
+def _reference_seeds(scenario: Scenario) -> list[np.ndarray]:
+    """Fixed seeds spread over the workspace, inside the limits."""
+    home = home_rad(scenario)
+    lim = limits_for(scenario.robot.model)
+    seeds = [home]
+    for j1 in (-1.2, 0.0, 1.2):
+        for j7 in (-1.5, 1.5):
+            q = home.copy()
+            q[0] += j1
+            q[6] = j7
+            seeds.append(np.clip(q, lim.q_min + 0.05, lim.q_max - 0.05))
+    return seeds
+
+
+def _ik_chunk(args) -> list[np.ndarray]:
+    scenario, directions = args
+    kin, scene = _worker_objects(scenario)
+    pc = scenario.planning
+    refs = _reference_seeds(scenario)
+    out: list[np.ndarray] = []
+    prev: list[np.ndarray] = []
+    for d in directions:
+        seeds = prev[:3] + refs if prev else refs
+        cands = kin.candidates(np.asarray(d), pc.ik_rolls, pc.ik_candidates, seeds, is_valid=scene.is_valid)
+        arr = np.array(cands).reshape(-1, 7)
+        out.append(arr)
+        if len(arr):
+            prev = list(arr)
+    return out
+
+
+def _segment_chunk(args) -> list:
+    from hil.segments import plan_segment
+
+    scenario, jobs = args
+    _, scene = _worker_objects(scenario)
+    res = []
+    for q0, q1, seed in jobs:
+        sp = plan_segment(scene, q0, q1, scenario.planning, seed)
+        res.append(None if sp is None else (sp.waypoints, sp.method))
+    return res
+
+
+def _map(fn, jobs: list, workers: int, label: str, progress: bool) -> list:
+    """Run ``fn`` over ``jobs`` (each returning a list) in ``workers`` processes, in order."""
+    out: list = []
+    with Progress(label, len(jobs), progress) as bar:
+        if workers <= 1:
+            for job in jobs:
+                out.append(fn(job))
+                bar.update()
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for r in pool.map(fn, jobs):
+                    out.append(r)
+                    bar.update()
+    return [x for chunk in out for x in chunk]
+
+
+def _chunks(items: Sequence, n: int) -> list[list]:
+    k = max(1, math.ceil(len(items) / n))
+    return [list(items[i:i + k]) for i in range(0, len(items), k)]
+
+
+# ---------------------------------------------------------------------------------------
+
+def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool = True,
+                     log: Log = print, scene=None) -> PlanResult:
+    """Plan (or load from the cache) the acquisition the scenario asks for."""
+    from hil.scene import PlanningScene
+
+    t0 = time.perf_counter()
+    scene = scene or PlanningScene(scenario)
+    env_id = environment_id(scene.describe(), scenario)
+    req_id = request_id(scenario)
+    cache_dir = Path(scenario.planning.cache_dir)
+    if use_cache:
+        cached = load_plan(cache_dir, env_id, req_id)
+        if cached is not None:
+            return PlanResult(cached, True, time.perf_counter() - t0, {})
+    pc = scenario.planning
+    workers = max(1, pc.workers)
+    limits = limits_for(scenario.robot.model)
+    wps = sample_waypoints(scenario.trajectory)
+    n = len(wps)
+    timings = {}
+
+    # 2. IK candidates
+    t = time.perf_counter()
+    dirs = [w.direction for w in wps]
+    chunks = _chunks(dirs, workers * 8)
+    cands = _map(_ik_chunk, [(scenario, c) for c in chunks], workers, "IK", progress)
+    timings["ik_s"] = time.perf_counter() - t
+    status = np.array(["planned" if len(c) else "unreachable_ik" for c in cands], dtype=object)
+    reachable = [i for i in range(n) if len(cands[i])]
+    log(f"IK: {len(reachable)}/{n} way-points have valid configurations ({timings['ik_s']:.1f} s)")
+
+    # 3.-4. order and candidates
+    t = time.perf_counter()
+    start_q = home_rad(scenario)
+    if scenario.trajectory.order == "optimised":
+        order = optimised_order(reachable, cands, start_q, limits)
+    else:
+        order = list(reachable)
+    chosen, est = choose_candidates(order, cands, start_q, limits)
+    q_sel = {i: cands[i][k] for i, k in zip(order, chosen)}
+    timings["order_s"] = time.perf_counter() - t
+
+    # 5. segments, in parallel for consecutive pairs, then the failures one by one
+    t = time.perf_counter()
+    seq = [start_q] + [q_sel[i] for i in order]
+    jobs = [(seq[k], seq[k + 1], scenario.seed * 100003 + k) for k in range(len(order))]
+    first = _map(_segment_chunk, [(scenario, c) for c in _chunks(jobs, workers * 8)], workers, "paths", progress)
+    pieces = _resolve_segments(scenario, scene, order, cands, q_sel, start_q, first, status, log)
+    timings["segments_s"] = time.perf_counter() - t
+
+    # 6. timing
+    final_order = [p.to_index for p in pieces]
+    timed = []
+    for p in pieces:
+        segs = time_path_segments(p.waypoints, limits, scenario.speed_factor)
+        timed.append(Piece(p.from_index, p.to_index, p.waypoints, tuple(s.duration_s for s in segs), p.method))
+    q_all = np.full((n, 7), np.nan)
+    for i in final_order:
+        q_all[i] = q_sel[i]
+    plan = Plan(env_id=env_id, request_id=req_id, created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                kind=scenario.trajectory.kind, directions=np.array(dirs), pixels=np.array([w.pixel for w in wps]),
+                status=tuple(str(s) for s in status), q=q_all, order=np.array(final_order, dtype=int),
+                start_q=start_q, pieces=tuple(timed))
+    save_plan(plan, cache_dir)
+    wall = time.perf_counter() - t0
+    timings["total_s"] = wall
+    log(f"plan: {len(final_order)}/{n} way-points planned, motion {sum(sum(p.durations_s) for p in timed):.1f} s "
+        f"({wall:.1f} s to plan)")
+    return PlanResult(plan, False, wall, timings)
+
+
+def _resolve_segments(scenario, scene, order, cands, q_sel, start_q, first, status, log) -> list[Piece]:
+    """Chain the planned segments; repair failures with other candidates or the i+2 rule."""
+    from hil.segments import plan_segment
+
+    pieces: list[Piece] = []
+    prev_idx, prev_q = -1, start_q
+    k = 0
+    while k < len(order):
+        idx = order[k]
+        res = first[k] if (prev_idx == (order[k - 1] if k > 0 else -1)) else None
+        if res is None:
+            # try the chosen and then the other candidates of this way-point from where we are
+            options = [q_sel[idx]] + [c for c in cands[idx] if not np.array_equal(c, q_sel[idx])]
+            for j, q in enumerate(options):
+                sp = plan_segment(scene, prev_q, q, scenario.planning, scenario.seed * 100003 + 7919 * k + j)
+                if sp is not None:
+                    q_sel[idx] = q
+                    res = (sp.waypoints, sp.method)
+                    break
+        if res is None:
+            status[idx] = "unreachable_path"
+            log(f"  way-point {idx}: no path from {'start' if prev_idx < 0 else prev_idx}; marked unreachable, "
+                f"going on to the next")
+            k += 1
+            continue
+        # the next segment was planned from the first choice; if another candidate was taken, replan it
+        if k + 1 < len(order) and first[k + 1] is not None and not np.allclose(first[k + 1][0][0], q_sel[idx]):
+            first[k + 1] = None
+        pieces.append(Piece(prev_idx, idx, np.asarray(res[0]), (), res[1]))
+        prev_idx, prev_q = idx, q_sel[idx]
+        k += 1
+    return pieces

@@ -1,0 +1,614 @@
+"""The planning scene: the arm's capsules against the lab boxes and the X-ray beam (python-fcl).
+
+Frames and units. Lab frame: origin at the isocentre, x along the central ray from the source
+to the detector, z up; lengths in m, joint positions in rad, order J1..J7. Link k's capsules
+are given in link k's frame (``drivers.robot_model.LINK_CAPSULES``); the holder is "link 8"
+on the flange frame (``holder_capsules``). The sample sits inside the holder's cylinder (the
+config validation keeps it in the bore and below the rim), so the cylinder capsule covers it.
+
+What is checked (the paper's "passive collision detection", with the beam as a box):
+
+- obstacles, every capsule inflated by ``planning.link_padding_m``:
+  ``full``: the table, the source and detector housings, the hutch floor and walls, and the
+  beam box; ``table_only``: the table and the beam box; ``table_only_no_beam``: the table.
+  Extra boxes (``extra_boxes``) are added to every variant.
+- the beam box runs from the focal spot (x = -source_to_isocentre_m) to the detector face
+  (x = +isocentre_to_detector_m) with the cross-section ``planning.beam_size_m`` (y, z) about
+  the central ray. Only arm links 1..7 may not enter it: the holder and the sample are meant
+  to be in the beam.
+- link 0 (the base) stands on the table and is never checked against it; it does not move,
+  so its other obstacle pairs are decided once, at construction.
+- self-collision on ``self_collision_pairs()``, every capsule inflated by
+  ``planning.self_collision_padding_m`` (so two capsules must keep 2 x that padding apart).
+- the official joint limits of ``limits_for(scenario.robot.model)``, bounds included.
+
+Speed. ``is_valid`` runs a numpy forward kinematics (a prefix-product scan: few numpy calls),
+then a broad phase that is exact along the box axes (the capsule's padded bounding box
+against each box: a separating-axis test) and a bounding-sphere test for the self pairs; only
+the pairs it cannot clear go to ``fcl.collide``. Obstacle pairs that can never meet (the box
+is farther from the shoulder than the capsule can reach, a triangle-inequality bound over the
+joint offsets) are dropped at construction. About 31-36 us a call on the 2-core development
+machine (target 50 us). ``valid_many`` does the same for many configurations at once, with an
+exact numpy narrow phase (segment-segment and segment-box distances) instead of one fcl call
+per flagged pair: about 6 us a configuration in batches of 256. ``segment_valid`` uses it.
+
+Exactness. fcl's boolean ``collide`` of a capsule and a box is right to 1e-6 m (measured),
+its GJK *distance* only to about 1e-4 m; the numpy distances are exact (tested against a brute
+force). ``first_collision`` uses fcl on every pair (also the ones the broad phase drops);
+``clearance`` uses the exact distances, and fcl's signed distance only where a capsule's axis
+enters a box. Tests check that ``is_valid``, ``valid_many`` and ``first_collision`` agree.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import fcl
+import numpy as np
+
+from drivers.lab_geometry import LabBox, static_boxes
+from drivers.robot_model import (JOINT_ORIGINS, LINK_CAPSULES, base_transform, holder_capsules, limits_for,
+                                 self_collision_pairs, transform)
+
+__all__ = ["PlanningScene", "Obstacle", "ArmCapsule", "VARIANTS", "HOLDER_LINK", "BEAM_LINKS"]
+
+#: Scene variants (``planning.scene``).
+VARIANTS = ("full", "table_only", "table_only_no_beam")
+#: Link index of the holder (its capsules are on the flange frame).
+HOLDER_LINK = 8
+#: Links that may not enter the beam box.
+BEAM_LINKS = tuple(range(1, 8))
+#: Links checked against the table (the base, link 0, stands on it).
+TABLE_LINKS = tuple(range(1, 9))
+ALL_LINKS = tuple(range(0, 9))
+
+_CHUNK = 256  # configurations per valid_many batch in segment_valid
+_EPS = 1e-12
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """An axis-aligned box obstacle in the lab frame.
+
+    ``size_m`` full extents (x, y, z) and ``centre_m``, m; ``links``: the link indices that
+    may not touch it (8 = holder); ``padding_m``: inflation of the arm's capsules against it.
+    """
+
+    name: str
+    kind: str
+    size_m: tuple[float, float, float]
+    centre_m: tuple[float, float, float]
+    links: tuple[int, ...]
+    padding_m: float
+
+    @property
+    def lo(self) -> np.ndarray:
+        return np.asarray(self.centre_m, dtype=float) - 0.5 * np.asarray(self.size_m, dtype=float)
+
+    @property
+    def hi(self) -> np.ndarray:
+        return np.asarray(self.centre_m, dtype=float) + 0.5 * np.asarray(self.size_m, dtype=float)
+
+
+@dataclass(frozen=True)
+class ArmCapsule:
+    """One capsule of the arm: end points ``p0_m``, ``p1_m`` in link ``link``'s frame (8: the
+    holder, on the flange frame), m; ``radius_m`` unpadded, m."""
+
+    name: str
+    link: int
+    p0_m: tuple[float, float, float]
+    p1_m: tuple[float, float, float]
+    radius_m: float
+
+    @property
+    def length_m(self) -> float:
+        return float(np.linalg.norm(np.subtract(self.p1_m, self.p0_m)))
+
+
+def _link_name(link: int) -> str:
+    return "holder" if link == HOLDER_LINK else f"link {link}"
+
+
+def _capsule_frame(p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """Pose (4x4, in the link frame) of an fcl capsule (centred, axis = local z) from p0 to p1."""
+    axis = p1 - p0
+    length = float(np.linalg.norm(axis))
+    z = axis / length if length > _EPS else np.array([0.0, 0.0, 1.0])
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    t = np.eye(4)
+    t[:3, 0], t[:3, 1], t[:3, 2], t[:3, 3] = x, y, z, 0.5 * (p0 + p1)
+    return t
+
+
+def _fcl_tf(t: np.ndarray) -> fcl.Transform:
+    return fcl.Transform(t[:3, :3], t[:3, 3])
+
+
+# ---------------------------------------------------------------------------------------
+# exact numpy narrow phase (squared distances between segments and segments / boxes)
+
+def segment_segment_dist2(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+    """Squared distance between segments [p0, p1] and [q0, q1], each (..., 3) m; returns (...)."""
+    d1 = p1 - p0
+    d2 = q1 - q0
+    r = p0 - q0
+    a = np.einsum("...i,...i->...", d1, d1)
+    e = np.einsum("...i,...i->...", d2, d2)
+    b = np.einsum("...i,...i->...", d1, d2)
+    c = np.einsum("...i,...i->...", d1, r)
+    f = np.einsum("...i,...i->...", d2, r)
+    a_safe = np.where(a > _EPS, a, 1.0)
+    e_safe = np.where(e > _EPS, e, 1.0)
+    denom = a * e - b * b
+    # closest point of the infinite lines (s on p, clamped); parallel or degenerate: s = 0
+    s = np.where(denom > _EPS * np.maximum(a * e, _EPS), (b * f - c * e) / np.where(denom > 0, denom, 1.0), 0.0)
+    s = np.clip(np.where(a > _EPS, s, 0.0), 0.0, 1.0)
+    t = np.where(e > _EPS, (b * s + f) / e_safe, 0.0)
+    # t out of [0, 1]: clamp it and recompute s for the clamped t
+    t_lo, t_hi = t < 0.0, t > 1.0
+    s = np.where(t_lo, np.clip(-c / a_safe, 0.0, 1.0), s)
+    s = np.where(t_hi, np.clip((b - c) / a_safe, 0.0, 1.0), s)
+    s = np.where(a > _EPS, s, 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    diff = (p0 + s[..., None] * d1) - (q0 + t[..., None] * d2)
+    return np.einsum("...i,...i->...", diff, diff)
+
+
+def segment_box_dist2(p0: np.ndarray, p1: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Squared distance between segments [p0, p1] and axis-aligned boxes [lo, hi], each (M, 3) m.
+
+    The squared distance to a box along the segment is convex and piecewise quadratic in the
+    segment parameter, with breaks where a coordinate crosses a face plane; on every piece the
+    quadratic is minimised in closed form, so the result is exact (0 when they intersect).
+    """
+    d = p1 - p0  # (M, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_lo = (lo - p0) / d
+        t_hi = (hi - p0) / d
+    brk = np.concatenate([np.zeros((len(d), 1)), np.ones((len(d), 1)), t_lo, t_hi], axis=1)
+    brk = np.sort(np.clip(np.nan_to_num(brk, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0), axis=1)  # (M, 8)
+    a_t, b_t = brk[:, :-1], brk[:, 1:]  # the 7 pieces
+    mid = 0.5 * (a_t + b_t)
+    x = p0[:, None, :] + mid[..., None] * d[:, None, :]  # (M, 7, 3)
+    below = x < lo[:, None, :]
+    above = x > hi[:, None, :]
+    bound = np.where(below, lo[:, None, :], hi[:, None, :])
+    active = below | above
+    dd = np.where(active, d[:, None, :], 0.0)
+    qa = np.einsum("mkj,mkj->mk", dd, dd)
+    qb = np.einsum("mkj,mkj->mk", dd, np.where(active, p0[:, None, :] - bound, 0.0))
+    t_star = np.clip(np.where(qa > _EPS, -qb / np.where(qa > _EPS, qa, 1.0), a_t), a_t, b_t)
+    xs = p0[:, None, :] + t_star[..., None] * d[:, None, :]
+    gap = np.maximum(np.maximum(lo[:, None, :] - xs, xs - hi[:, None, :]), 0.0)
+    return np.einsum("mkj,mkj->mk", gap, gap).min(axis=1)
+
+
+# ---------------------------------------------------------------------------------------
+
+class PlanningScene:
+    """Collision-checking scene of the arm (capsules) in the lab for one scenario.
+
+    Args:
+        scenario: the ``drivers.config.Scenario`` (lab geometry, holder, sample, robot model,
+            planning paddings).
+        variant: "full", "table_only" or "table_only_no_beam"; default
+            ``scenario.planning.scene``.
+        extra_boxes: further axis-aligned obstacle boxes (lab frame, e.g. a fixture or a test
+            obstacle), added to every variant and checked against every link, the base included.
+
+    Attributes: ``variant``; ``obstacles`` (``Obstacle``, the beam included when the variant
+    has it); ``beam`` (the beam box, also for the variant without it); ``capsules``
+    (``ArmCapsule``); ``q_min``, ``q_max`` (official limits, rad); ``base`` (lab-from-base 4x4).
+    Not thread-safe (the fcl objects are moved in place): one scene per thread or process.
+    """
+
+    def __init__(self, scenario, variant: str | None = None, extra_boxes: Sequence[LabBox] = ()):
+        variant = scenario.planning.scene if variant is None else variant
+        if variant not in VARIANTS:
+            raise ValueError(f"planning scene variant {variant!r}: unknown, allowed: {', '.join(VARIANTS)}")
+        self.variant = variant
+        self.scenario = scenario
+        pl, lab = scenario.planning, scenario.lab
+        self.link_padding_m = float(pl.link_padding_m)
+        self.self_collision_padding_m = float(pl.self_collision_padding_m)
+        self.robot_model = scenario.robot.model
+        lim = limits_for(scenario.robot.model)
+        self.q_min = np.array(lim.q_min, dtype=float)
+        self.q_max = np.array(lim.q_max, dtype=float)
+        self.base = base_transform(lab.robot_base_xyz_m, math.radians(lab.robot_base_yaw_deg))
+
+        # -- obstacles -----------------------------------------------------------------
+        x0, x1 = -lab.source_to_isocentre_m, lab.isocentre_to_detector_m
+        by, bz = pl.beam_size_m
+        pad = self.link_padding_m
+        #: The beam box (also for the variant without it: ``in_beam`` still answers).
+        self.beam = Obstacle("beam", "beam", (x1 - x0, float(by), float(bz)), (0.5 * (x0 + x1), 0.0, 0.0),
+                             BEAM_LINKS, pad)
+        obstacles: list[Obstacle] = []
+        for b in static_boxes(lab):
+            if variant == "full" or b.kind == "table":
+                links = TABLE_LINKS if b.kind == "table" else ALL_LINKS
+                obstacles.append(Obstacle(b.name, b.kind, tuple(map(float, b.size_m)),
+                                          tuple(map(float, b.centre_m)), links, pad))
+        if variant in ("full", "table_only"):
+            obstacles.append(self.beam)
+        names = {o.name for o in obstacles}
+        for b in extra_boxes:
+            if b.name in names:
+                raise ValueError(f"extra box {b.name!r}: the scene already has an object of that name")
+            names.add(b.name)
+            obstacles.append(Obstacle(b.name, b.kind, tuple(map(float, b.size_m)), tuple(map(float, b.centre_m)),
+                                      ALL_LINKS, pad))
+        self.obstacles: tuple[Obstacle, ...] = tuple(obstacles)
+
+        # -- the arm -------------------------------------------------------------------
+        caps: list[ArmCapsule] = []
+        for link in sorted(LINK_CAPSULES):
+            items = LINK_CAPSULES[link]
+            for i, (p0, p1, r) in enumerate(items):
+                caps.append(ArmCapsule(f"link{link}_capsule{i}", link, tuple(map(float, p0)),
+                                       tuple(map(float, p1)), float(r)))
+        for i, (p0, p1, r) in enumerate(holder_capsules(scenario.holder, scenario.sample)):
+            caps.append(ArmCapsule(f"holder_capsule{i}", HOLDER_LINK, tuple(map(float, p0)),
+                                   tuple(map(float, p1)), float(r)))
+        self.capsules: tuple[ArmCapsule, ...] = tuple(caps)
+        n = len(caps)
+        self._cap_link = np.array([c.link for c in caps])
+        p0s = np.array([c.p0_m for c in caps])
+        p1s = np.array([c.p1_m for c in caps])
+        pts = np.ones((n, 4, 3))  # homogeneous p0, p1, midpoint per capsule, in the link frame
+        pts[:, :3, 0], pts[:, :3, 1], pts[:, :3, 2] = p0s, p1s, 0.5 * (p0s + p1s)
+        self._cap_pts = pts
+        self._cap_local = np.array([_capsule_frame(a, b) for a, b in zip(p0s, p1s)])  # (n, 4, 4)
+        radius = np.array([c.radius_m for c in caps])
+        self._r_obs = radius + pad
+        self._r_self = radius + self.self_collision_padding_m
+        half_len = 0.5 * np.linalg.norm(p1s - p0s, axis=1)
+
+        # kinematics: origins with the base folded into joint 1's origin. O_k Rz(q) is linear in
+        # (cos q, sin q): O_k Rz(q) = K0_k + cos q K1_k + sin q K2_k.
+        origins = np.array([transform(x, r) for x, r in JOINT_ORIGINS])
+        origins[0] = self.base @ origins[0]
+        self._o01 = origins[:7, :, :2].copy()  # columns rotated by the joint angle
+        self._o23 = origins[:7, :, 2:].copy()
+        self._o_flange = origins[7].copy()
+        rz_c, rz_s = np.diag([1.0, 1.0, 0.0, 0.0]), np.zeros((4, 4))
+        rz_s[0, 1], rz_s[1, 0] = -1.0, 1.0
+        self._k0 = origins[:7] @ np.diag([0.0, 0.0, 1.0, 1.0])
+        self._k12 = np.stack([(origins[:7] @ rz_c).reshape(7, 16), (origins[:7] @ rz_s).reshape(7, 16)], axis=1)
+        self._phase = np.array([0.0, math.pi / 2])  # cos(q - pi/2) = sin q
+        self._p_init = np.empty((9, 4, 4))
+        self._p_init[0] = np.eye(4)  # link 0's capsule points are stored in the lab frame
+        self._p_init[8] = self._o_flange
+        link0 = self._cap_link == 0
+        self._cap_pts[link0] = self.base @ self._cap_pts[link0]
+        self._cap_local[link0] = self.base @ self._cap_local[link0]
+
+        # fcl objects: three capsule sets (obstacle padding, self padding, none) and the boxes
+        def capsule_objects(radii: np.ndarray) -> list[fcl.CollisionObject]:
+            return [fcl.CollisionObject(fcl.Capsule(float(r), float(2 * h)), fcl.Transform())
+                    for r, h in zip(radii, half_len)]
+        self._fc_obs = capsule_objects(self._r_obs)
+        self._fc_self = capsule_objects(self._r_self)
+        self._fc_bare = capsule_objects(radius)
+        self._fc_box = [self._box_object(o) for o in self.obstacles]
+        self._fc_beam = self._box_object(self.beam)
+        self._creq = fcl.CollisionRequest()
+        self._dreq = fcl.DistanceRequest(enable_signed_distance=True)
+
+        # obstacle pairs: every (capsule, box) the rules ask for
+        shoulder = (self.base @ np.array([*JOINT_ORIGINS[0][0], 1.0]))[:3]
+        reach = self._capsule_reach(p0s, p1s) + self._r_obs
+        all_pairs, hot_pairs = [], []
+        for k, o in enumerate(self.obstacles):
+            d_box = float(np.linalg.norm(np.maximum(np.maximum(o.lo - shoulder, shoulder - o.hi), 0.0)))
+            for c, cap in enumerate(caps):
+                if cap.link not in o.links:
+                    continue
+                all_pairs.append((c, k))
+                if cap.link != 0 and d_box <= reach[c] + 1e-9:
+                    hot_pairs.append((c, k))
+        self._obs_pairs = np.array(all_pairs, dtype=int).reshape(-1, 2)
+        hp = np.array(hot_pairs, dtype=int).reshape(-1, 2)
+        self._hot_c, self._hot_k = hp[:, 0].copy(), hp[:, 1].copy()
+        lo_b = np.array([o.lo for o in self.obstacles]).reshape(-1, 3)
+        hi_b = np.array([o.hi for o in self.obstacles]).reshape(-1, 3)
+        self._hot_lo = lo_b[self._hot_k]
+        self._hot_hi = hi_b[self._hot_k]
+        self._hot_lo_inf = self._hot_lo - self._r_obs[self._hot_c, None]  # boxes grown by the padded radius
+        self._hot_hi_inf = self._hot_hi + self._r_obs[self._hot_c, None]
+        self._hot_r2 = self._r_obs[self._hot_c] ** 2
+
+        # self pairs
+        link_pairs = set(self_collision_pairs())
+        sp = [(i, j) for i in range(n) for j in range(i + 1, n)
+              if (min(caps[i].link, caps[j].link), max(caps[i].link, caps[j].link)) in link_pairs]
+        spa = np.array(sp, dtype=int).reshape(-1, 2)
+        self._self_i, self._self_j = spa[:, 0].copy(), spa[:, 1].copy()
+        rsum = self._r_self[self._self_i] + self._r_self[self._self_j]
+        self._self_r2 = rsum ** 2
+        self._self_diff = np.zeros((len(spa), n))  # midpoint differences of the pairs, as one product
+        self._self_diff[np.arange(len(spa)), self._self_i] = 1.0
+        self._self_diff[np.arange(len(spa)), self._self_j] = -1.0
+        self._self_bound2 = (rsum + half_len[self._self_i] + half_len[self._self_j]) ** 2
+
+        # the base does not move: its obstacle pairs are decided once
+        frames0 = self._frames1(np.zeros(7))
+        self._place(self._fc_obs, frames0, [c for c in range(n) if caps[c].link == 0])
+        self._static_hits = [f"{_link_name(0)} ({caps[c].name}) vs {self.obstacles[k].name}"
+                             for c, k in all_pairs if caps[c].link == 0
+                             and fcl.collide(self._fc_obs[c], self._fc_box[k], self._creq) > 0]
+
+    # -- construction helpers --------------------------------------------------------------
+    @staticmethod
+    def _box_object(o: Obstacle) -> fcl.CollisionObject:
+        return fcl.CollisionObject(fcl.Box(*o.size_m), fcl.Transform(np.eye(3), np.array(o.centre_m, dtype=float)))
+
+    def _capsule_reach(self, p0s: np.ndarray, p1s: np.ndarray) -> np.ndarray:
+        """Per capsule, a bound (m) on the distance of its axis from the shoulder (frame 1's
+        origin) over all configurations: the chain of joint-origin offsets from the shoulder to
+        the capsule's frame plus its farther end point (triangle inequality)."""
+        lengths = [float(np.linalg.norm(xyz)) for xyz, _ in JOINT_ORIGINS]  # frame m+1's origin in frame m
+        out = np.empty(len(p0s))
+        for c, (a, b) in enumerate(zip(p0s, p1s)):
+            k = int(self._cap_link[c])
+            chain = lengths[0] if k == 0 else sum(lengths[1:k])
+            out[c] = chain + max(float(np.linalg.norm(a)), float(np.linalg.norm(b)))
+        return out
+
+    # -- kinematics ------------------------------------------------------------------------
+    def _frames(self, qs: np.ndarray) -> np.ndarray:
+        """(N, 9, 4, 4) lab-frame transforms of link1..link7 and the flange (index 1..8) for
+        (N, 7) joint positions, rad; index 0 is the identity (link 0's capsules are stored in
+        the lab frame, the base does not move)."""
+        n = qs.shape[0]
+        c = np.cos(qs)[..., None]
+        s = np.sin(qs)[..., None]
+        loc = np.empty((n, 7, 4, 4))
+        loc[..., 0] = self._o01[..., 0] * c + self._o01[..., 1] * s
+        loc[..., 1] = self._o01[..., 1] * c - self._o01[..., 0] * s
+        loc[..., 2:] = self._o23
+        out = np.empty((n, 9, 4, 4))
+        out[:, 0] = np.eye(4)
+        f = loc[:, 0]
+        out[:, 1] = f
+        for k in range(1, 7):
+            f = f @ loc[:, k]
+            out[:, k + 1] = f
+        out[:, 8] = f @ self._o_flange
+        return out
+
+    def _frames1(self, q: np.ndarray) -> np.ndarray:
+        """``_frames`` for one configuration (7,) rad -> (9, 4, 4), as a prefix-product scan
+        (3 batched products instead of 7 sequential ones: fewer numpy calls)."""
+        cs = np.cos(q[:, None] - self._phase)
+        p = self._p_init.copy()
+        chain = p[1:]
+        chain[:7] = self._k0 + (cs[:, None, :] @ self._k12).reshape(7, 4, 4)
+        chain[1:] = chain[:-1] @ chain[1:]
+        chain[2:] = chain[:-2] @ chain[2:]
+        chain[4:] = chain[:-4] @ chain[4:]
+        return p
+
+    def _place(self, objects: list, frames: np.ndarray, caps: Iterable[int]) -> None:
+        for c in caps:
+            objects[c].setTransform(_fcl_tf(frames[self._cap_link[c]] @ self._cap_local[c]))
+
+    def _check_q(self, q) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (7,):
+            raise ValueError(f"a configuration is 7 joint positions (rad), got shape {q.shape}")
+        return q
+
+    # -- validity ------------------------------------------------------------------------
+    def within_limits(self, q) -> bool:
+        """Whether every joint of q (rad) is within the official limits, bounds included."""
+        q = self._check_q(q)
+        return bool(((q >= self.q_min) & (q <= self.q_max)).all())  # NaN fails
+
+    def is_valid(self, q) -> bool:
+        """Whether q (7 joint positions, rad) is within the official limits and collision-free
+        (padded capsules against the obstacles, padded self-collision pairs)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (7,):
+            raise ValueError(f"a configuration is 7 joint positions (rad), got shape {q.shape}")
+        if not ((q >= self.q_min) & (q <= self.q_max)).all() or self._static_hits:
+            return False
+        frames = self._frames1(q)
+        pts = frames[self._cap_link] @ self._cap_pts  # (n, 4, 3): p0, p1, mid
+        a, b = pts[:, :3, 0], pts[:, :3, 1]
+        hc = self._hot_c
+        flag = ((np.minimum(a, b)[hc] < self._hot_hi_inf) & (np.maximum(a, b)[hc] > self._hot_lo_inf)).all(1)
+        if flag.any():
+            for i in np.flatnonzero(flag):
+                c = hc[i]
+                obj = self._fc_obs[c]
+                obj.setTransform(_fcl_tf(frames[self._cap_link[c]] @ self._cap_local[c]))
+                if fcl.collide(obj, self._fc_box[self._hot_k[i]], self._creq) > 0:
+                    return False
+        d = self._self_diff @ pts[:, :3, 2]
+        flag = (d * d).sum(1) < self._self_bound2
+        if flag.any():
+            placed = set()
+            for p in np.flatnonzero(flag):
+                i, j = self._self_i[p], self._self_j[p]
+                for c in (i, j):
+                    if c not in placed:
+                        self._fc_self[c].setTransform(_fcl_tf(frames[self._cap_link[c]] @ self._cap_local[c]))
+                        placed.add(c)
+                if fcl.collide(self._fc_self[i], self._fc_self[j], self._creq) > 0:
+                    return False
+        return True
+
+    def valid_many(self, qs) -> np.ndarray:
+        """``is_valid`` for many configurations at once: (N, 7) rad -> (N,) bool.
+
+        Same rules and broad phase as ``is_valid``; the pairs the broad phase cannot clear are
+        decided by the exact numpy distances (``segment_box_dist2``, ``segment_segment_dist2``).
+        """
+        qs = np.asarray(qs, dtype=float)
+        if qs.ndim != 2 or qs.shape[1] != 7:
+            raise ValueError(f"configurations are (N, 7) joint positions (rad), got shape {qs.shape}")
+        ok = ((qs >= self.q_min) & (qs <= self.q_max)).all(axis=1)
+        if self._static_hits or not ok.any():
+            return np.zeros(len(qs), dtype=bool)
+        idx = np.flatnonzero(ok)
+        frames = self._frames(qs[idx])
+        pts = frames[:, self._cap_link] @ self._cap_pts  # (N, n, 4, 3)
+        a, b = pts[..., :3, 0], pts[..., :3, 1]
+        hc = self._hot_c
+        flag = ((np.minimum(a, b)[:, hc] < self._hot_hi_inf) & (np.maximum(a, b)[:, hc] > self._hot_lo_inf)).all(2)
+        ni, qi = np.nonzero(flag)
+        bad = np.zeros(len(idx), dtype=bool)
+        if len(ni):
+            c = hc[qi]
+            d2 = segment_box_dist2(a[ni, c], b[ni, c], self._hot_lo[qi], self._hot_hi[qi])
+            bad[ni[d2 <= self._hot_r2[qi]]] = True
+        d = self._self_diff @ pts[..., :3, 2]  # (N, P, 3)
+        flag = np.einsum("npj,npj->np", d, d) < self._self_bound2
+        flag[bad] = False
+        ni, pi = np.nonzero(flag)
+        if len(ni):
+            i, j = self._self_i[pi], self._self_j[pi]
+            d2 = segment_segment_dist2(a[ni, i], b[ni, i], a[ni, j], b[ni, j])
+            bad[ni[d2 <= self._self_r2[pi]]] = True
+        ok[idx[bad]] = False
+        return ok
+
+    def segment_valid(self, q0, q1, step_rad: float) -> bool:
+        """Whether the straight joint line from q0 to q1 (rad) is valid at configurations no
+        more than ``step_rad`` apart in the max-norm (rad), both end points included.
+
+        A coarse, evenly spread subset of the configurations is checked first (most invalid
+        lines fail there), then the rest in batches.
+        """
+        q0, q1 = self._check_q(q0), self._check_q(q1)
+        if not step_rad > 0.0:
+            raise ValueError(f"step_rad must be > 0 rad, got {step_rad!r}")
+        span = float(np.max(np.abs(q1 - q0)))
+        n = max(1, math.ceil(span / step_rad))  # intervals
+        s = np.arange(n + 1) / n
+        stride = max(1, n // 32)
+        first = np.zeros(n + 1, dtype=bool)
+        first[::stride] = True
+        first[-1] = True
+        for part in (np.flatnonzero(first), np.flatnonzero(~first)):
+            for k in range(0, len(part), _CHUNK):
+                sk = s[part[k:k + _CHUNK]]
+                if not self.valid_many(q0 + sk[:, None] * (q1 - q0)).all():
+                    return False
+        return True
+
+    def in_beam(self, q) -> bool:
+        """Whether any arm link 1..7 (unpadded capsules) intersects the beam box at q (rad).
+
+        Answers for every variant, also the one without the beam as an obstacle."""
+        q = self._check_q(q)
+        frames = self._frames1(q)
+        for c, cap in enumerate(self.capsules):
+            if cap.link in BEAM_LINKS:
+                self._place(self._fc_bare, frames, (c,))
+                if fcl.collide(self._fc_bare[c], self._fc_beam, self._creq) > 0:
+                    return True
+        return False
+
+    # -- diagnostics -----------------------------------------------------------------------
+    def first_collision(self, q) -> str | None:
+        """A readable reason why q (rad) is invalid, or None when ``is_valid(q)``: the joint out
+        of limits, or the first link (capsule) against the object or link it touches."""
+        q = self._check_q(q)
+        for i in range(7):
+            if not self.q_min[i] <= q[i] <= self.q_max[i]:
+                return (f"J{i + 1} = {q[i]:.4f} rad outside the official {self.robot_model} limits "
+                        f"[{self.q_min[i]:.4f}, {self.q_max[i]:.4f}] rad")
+        if self._static_hits:
+            return self._static_hits[0] + " (the base does not move: every configuration is invalid)"
+        frames = self._frames1(q)
+        n = len(self.capsules)
+        self._place(self._fc_obs, frames, range(n))
+        self._place(self._fc_self, frames, range(n))
+        for c, k in self._obs_pairs:
+            if self._cap_link[c] != 0 and fcl.collide(self._fc_obs[c], self._fc_box[k], self._creq) > 0:
+                cap, o = self.capsules[c], self.obstacles[k]
+                what = "the X-ray beam box" if o.kind == "beam" else o.kind
+                return f"{_link_name(cap.link)} ({cap.name}) vs {o.name} ({what}, padding {o.padding_m:g} m)"
+        for i, j in zip(self._self_i, self._self_j):
+            if fcl.collide(self._fc_self[i], self._fc_self[j], self._creq) > 0:
+                ci, cj = self.capsules[i], self.capsules[j]
+                return (f"{_link_name(ci.link)} ({ci.name}) vs {_link_name(cj.link)} ({cj.name}): self-collision "
+                        f"(padding {self.self_collision_padding_m:g} m each)")
+        return None
+
+    def clearance(self, q) -> float:
+        """Smallest signed distance (m) at q (rad) between the padded capsules and the obstacles
+        they are checked against, and between the padded capsules of every self pair;
+        negative: penetration depth. Joint limits are not part of it.
+
+        Exact (numpy) wherever a capsule's axis is outside the other shape, where the signed
+        distance is the axis distance minus the radii; fcl's signed distance (EPA) only where
+        an axis enters a box. (fcl's GJK distance between a capsule and a box is only good to
+        about 1e-4 m, its boolean collide to 1e-6 m.)"""
+        q = self._check_q(q)
+        frames = self._frames1(q)
+        pts = frames[self._cap_link] @ self._cap_pts
+        a, b = pts[:, :3, 0], pts[:, :3, 1]
+        oc, ok = self._obs_pairs[:, 0], self._obs_pairs[:, 1]
+        lo = np.array([o.lo for o in self.obstacles]).reshape(-1, 3)
+        hi = np.array([o.hi for o in self.obstacles]).reshape(-1, 3)
+        d_obs = np.sqrt(segment_box_dist2(a[oc], b[oc], lo[ok], hi[ok])) - self._r_obs[oc]
+        for p in np.flatnonzero(d_obs <= -self._r_obs[oc] + _EPS):  # the axis is inside the box
+            c, k = oc[p], ok[p]
+            self._place(self._fc_obs, frames, (c,))
+            d_obs[p] = min(fcl.distance(self._fc_obs[c], self._fc_box[k], self._dreq, fcl.DistanceResult()),
+                           -self._r_obs[c])
+        i, j = self._self_i, self._self_j
+        d_self = np.sqrt(segment_segment_dist2(a[i], b[i], a[j], b[j])) - self._r_self[i] - self._r_self[j]
+        return float(min(d_obs.min(initial=math.inf), d_self.min(initial=math.inf)))
+
+    def capsule_segments(self, q) -> np.ndarray:
+        """(n, 2, 3) end points in the lab frame (m) of every capsule (order of ``capsules``) at q (rad)."""
+        q = self._check_q(q)
+        pts = self._frames1(q)[self._cap_link] @ self._cap_pts
+        return np.stack([pts[:, :3, 0], pts[:, :3, 1]], axis=1)
+
+    # -- identity --------------------------------------------------------------------------
+    def describe(self) -> list[dict]:
+        """Canonical, JSON-serialisable description of the scene: every obstacle (name, kind,
+        shape, dimensions, pose in the lab frame, padding, the links it is checked against),
+        every arm capsule (in its link frame) and the robot (model, limits, base pose in the
+        lab frame, self-collision pairs). Floats are rounded to 1e-9 (m, rad) so the list can be
+        hashed; the order is fixed."""
+        def r(v) -> list | float:
+            a = np.asarray(v, dtype=float)
+            return [round(float(x), 9) + 0.0 for x in a.ravel()] if a.ndim else round(float(a), 9) + 0.0
+        out: list[dict] = [{
+            "name": "robot", "kind": "robot", "shape": "chain", "model": self.robot_model,
+            "dimensions": {"joint_origins": [{"xyz_m": r(x), "rpy_rad": r(rp)} for x, rp in JOINT_ORIGINS]},
+            "pose": {"frame": "lab", "matrix": r(self.base)},
+            "q_min_rad": r(self.q_min), "q_max_rad": r(self.q_max),
+            "self_collision_pairs": [list(p) for p in self_collision_pairs()],
+            "self_collision_padding_m": r(self.self_collision_padding_m),
+            "variant": self.variant,
+        }]
+        for o in self.obstacles:
+            out.append({"name": o.name, "kind": o.kind, "shape": "box", "dimensions": {"size_m": r(o.size_m)},
+                        "pose": {"frame": "lab", "xyz_m": r(o.centre_m), "rotation": r(np.eye(3))},
+                        "padding_m": r(o.padding_m), "links": list(o.links)})
+        for c in self.capsules:
+            out.append({"name": c.name, "kind": "arm", "shape": "capsule", "link": c.link,
+                        "dimensions": {"radius_m": r(c.radius_m), "length_m": r(c.length_m)},
+                        "pose": {"frame": "flange" if c.link == HOLDER_LINK else f"link{c.link}",
+                                 "p0_m": r(c.p0_m), "p1_m": r(c.p1_m)},
+                        "padding_m": r(self.link_padding_m),
+                        "self_collision_padding_m": r(self.self_collision_padding_m)})
+        return out
+
+    def __repr__(self) -> str:
+        return (f"PlanningScene(variant={self.variant!r}, obstacles={[o.name for o in self.obstacles]}, "
+                f"capsules={len(self.capsules)})")
