@@ -115,6 +115,8 @@ class DriverConfig:
 @dataclass(frozen=True)
 class SimConfig:
     gui: bool = _f(False, "", "open the pybullet GUI instead of DIRECT")
+    realtime: bool = _f(False, "", "pace the simulated clock to wall time (to watch the GUI); default: as fast as "
+                        "the CPU allows")
 
 
 @dataclass(frozen=True)
@@ -198,8 +200,9 @@ class PlanningConfig:
     scene: str = _f("full", "", "planning scene: full (table, housings, walls, beam box), table_only (the "
                     "paper's wide-hutch variant: only the table and the beam), table_only_no_beam (only the table)",
                     choices=("full", "table_only", "table_only_no_beam"))
-    beam_size_m: tuple[float, ...] = _f((0.15, 0.15), "m",
-        "cross-section (y, z) of the beam box from source to detector that no arm link may enter (default: the holder cylinder's diagonal, so no link can hide the cylinder in any pose)", 0.0, 1.0, length=2)
+    beam_size_m: tuple[float, ...] = _f((0.10, 0.10), "m",
+        "cross-section (y, z) of the beam box from source to detector that no arm link may enter (default: the "
+        "sample's bounding sphere, 49 mm, with 25 mm to spare on each side, so no link hides the sample)", 0.0, 1.0, length=2)
     link_padding_m: float = _f(0.01, "m", "padding of the arm's capsules against lab obstacles and the beam",
                                0.0, 0.2)
     self_collision_padding_m: float = _f(0.02, "m",

@@ -186,6 +186,22 @@ LINK_CAPSULES: dict[int, tuple[tuple[tuple[float, float, float], tuple[float, fl
 }
 
 
+def capsule_frame(p0, p1) -> np.ndarray:
+    """4x4 pose of a capsule (centred, along its local z axis, as fcl, pybullet and URDF
+    place it) running from p0 to p1 (m, in the parent frame)."""
+    p0, p1 = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
+    axis = p1 - p0
+    length = float(np.linalg.norm(axis))
+    z = axis / length if length > 1e-12 else np.array([0.0, 0.0, 1.0])
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    t = np.eye(4)
+    t[:3, 0], t[:3, 1], t[:3, 2], t[:3, 3] = x, y, z, 0.5 * (p0 + p1)
+    return t
+
+
 def holder_capsules(holder: "HolderConfig", sample: "SampleConfig"):
     """Capsules of the holder (gripper part and cylinder) in the flange frame."""
     fr = holder_frames(holder, sample)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Optional
 
 from drivers.base import ArmDriver, ArmState, CollisionBehavior, MotionResult, RobotMode, StopCondition
@@ -27,6 +28,15 @@ class SimArmDriver(ArmDriver):
         self.lab = Lab(scenario) if lab is None else lab
         self.box = ControllerBox(scenario, self.lab, record=record)
         self.lab.set_joint_positions(self.box.q)
+        self.realtime = scenario.sim.realtime
+        self._wall0, self._sim0 = time.monotonic(), self.box.time_s
+
+    def _pace(self) -> None:
+        """With sim.realtime, sleep until wall time has caught up with the simulated clock."""
+        if self.realtime:
+            lag = (self.box.time_s - self._sim0) - (time.monotonic() - self._wall0)
+            if lag > 0:
+                time.sleep(lag)
 
     def read_state(self) -> ArmState:
         return self.box.state()
@@ -41,6 +51,7 @@ class SimArmDriver(ArmDriver):
             out = self.box.stream(trajectory.positions, finished=True, stop_condition=stop_condition)
         finally:
             self.lab.set_joint_positions(self.box.q)
+            self._pace()
         state = self.box.state()
         if out.status == "finished":
             return MotionResult(True, None, out.consumed, state)
@@ -61,12 +72,14 @@ class SimArmDriver(ArmDriver):
         except CommandRejected as exc:
             raise RecoveryFailed(str(exc)) from exc
         self.lab.set_joint_positions(self.box.q)
+        self._pace()
         st = self.box.state()
         if st.robot_mode != RobotMode.IDLE or st.current_errors:
             raise RecoveryFailed(f"box still in {st.robot_mode.name} with {st.current_errors}")
 
     def wait(self, duration_s: float) -> None:
         self.box.idle(duration_s)
+        self._pace()
 
     def event_log(self) -> list[str]:
         return list(self.box.events)

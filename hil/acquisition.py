@@ -47,6 +47,10 @@ from hil.timing import time_path
 Log = Callable[[str], None]
 
 
+class RunError(Exception):
+    """A run cannot go on as asked (e.g. resuming with a different plan)."""
+
+
 @dataclass(frozen=True)
 class RunSummary:
     """Counts of a run: planned way-points, executed (imaged), failed, reflexes."""
@@ -165,8 +169,12 @@ class Acquisition:
     def run(self, resume: bool = False) -> RunSummary:
         journal_path = self.run_dir / "journal.jsonl"
         records = read_journal(journal_path)
-        done = recorded_waypoints(records)
         plan = self.plan
+        for r in records:
+            if r["type"] == "start" and (r.get("env_id"), r.get("request_id")) != (plan.env_id, plan.request_id):
+                raise RunError(f"{journal_path} belongs to another plan (env {str(r.get('env_id'))[:12]}, request "
+                               f"{str(r.get('request_id'))[:12]}); it cannot be resumed with this one")
+        done = recorded_waypoints(records)
         order = [int(i) for i in plan.order]
         reflexes = sum(1 for r in records if r["type"] == "reflex")
         todo = [k for k, i in enumerate(order) if i not in done]

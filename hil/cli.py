@@ -115,7 +115,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import shutil
 
     from drivers.factory import make_arm
-    from hil.acquisition import Acquisition, new_run_dir, write_scenario
+    from hil.acquisition import Acquisition, RunError, new_run_dir, write_scenario
     from hil.plan_store import plan_path
     from hil.planner import plan_acquisition
     from hil.results import write_run_report
@@ -125,8 +125,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         run_dir = _latest_run(first) if args.resume == "latest" else Path(args.resume)
         if not (run_dir / "scenario.toml").exists():
             raise UsageError(f"--resume {run_dir}: not a run directory (no scenario.toml)")
-        scenario = load_scenario(run_dir / "scenario.toml")
-        print(f"resuming {run_dir}")
+        overrides = tuple(args.overrides) + (("sim.gui=true",) if args.gui else ())
+        scenario = load_scenario(run_dir / "scenario.toml", overrides)
+        print(f"resuming {run_dir}" + (f" with {', '.join(overrides)}" if overrides else ""))
     else:
         scenario = _load(args)
         run_dir = new_run_dir(scenario)
@@ -135,6 +136,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
           f"driver {scenario.driver.arm}, run directory {run_dir}")
     res = plan_acquisition(scenario)
     plan = res.plan
+    if args.resume and (run_dir / "plan.json").exists():
+        from hil.plan_store import load_plan_file
+        old = load_plan_file(run_dir / "plan.json")
+        if (old.env_id, old.request_id) != (plan.env_id, plan.request_id):
+            raise UsageError(f"--resume {run_dir}: the overrides change the plan (environment or request id "
+                             f"differs from the run's plan.json); resume with the run's own settings")
     shutil.copyfile(plan_path(Path(scenario.planning.cache_dir), plan.env_id, plan.request_id), run_dir / "plan.json")
     planned = sum(s == "planned" for s in plan.status)
     print(f"{'cached' if res.cached else 'new'} plan: {planned}/{len(plan.status)} way-points planned, "
@@ -142,6 +149,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     with make_arm(scenario) as arm:
         try:
             summary = Acquisition(scenario, plan, arm, run_dir).run(resume=bool(args.resume))
+        except RunError as exc:
+            raise UsageError(str(exc)) from None
         finally:
             log = arm.event_log()
             if log:

@@ -179,7 +179,7 @@ def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool 
     seq = [start_q] + [q_sel[i] for i in order]
     jobs = [(seq[k], seq[k + 1], scenario.seed * 100003 + k) for k in range(len(order))]
     first = _map(_segment_chunk, [(scenario, c) for c in _chunks(jobs, workers * 8)], workers, "paths", progress)
-    pieces = _resolve_segments(scenario, scene, order, cands, q_sel, start_q, first, status, log)
+    pieces = chain_segments(scenario, scene, order, cands, q_sel, start_q, status, first, log)
     timings["segments_s"] = time.perf_counter() - t
 
     # 6. timing
@@ -203,9 +203,20 @@ def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool 
     return PlanResult(plan, False, wall, timings)
 
 
-def _resolve_segments(scenario, scene, order, cands, q_sel, start_q, first, status, log) -> list[Piece]:
-    """Chain the planned segments; repair failures with other candidates or the i+2 rule."""
+def chain_segments(scenario: Scenario, scene, order: Sequence[int], cands: Sequence[np.ndarray], q_sel: dict,
+                   start_q: np.ndarray, status: np.ndarray, first: Optional[list] = None,
+                   log: Log = print) -> list[Piece]:
+    """Connect start -> order[0] -> order[1] -> ... with collision-free paths.
+
+    ``first[k]`` may hold an already planned (waypoints, method) for the k-th connection
+    (None: plan it here). When way-point i+1 cannot be reached from i with its chosen or any
+    other candidate, it is marked ``unreachable_path`` in ``status`` and i is connected to
+    i+2 (the paper's rule). ``q_sel`` (way-point -> chosen configuration) is updated when
+    another candidate is taken. Returns the pieces in visiting order (durations not yet set).
+    """
     from hil.segments import plan_segment
+
+    first = list(first) if first is not None else [None] * len(order)
 
     pieces: list[Piece] = []
     prev_idx, prev_q = -1, start_q

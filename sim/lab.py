@@ -33,7 +33,8 @@ from pybullet_utils.bullet_client import BulletClient
 
 from drivers.config import HolderConfig, SampleConfig, Scenario
 from drivers.lab_geometry import static_boxes
-from drivers.robot_model import JointLimits, helix_points, holder_frames, limits_for, rpy_matrix
+from drivers.robot_model import (LINK_CAPSULES, JointLimits, capsule_frame, helix_points, holder_frames, limits_for,
+                                 rpy_matrix)
 
 #: The stock URDF the arm is generated from.
 PANDA_URDF = os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
@@ -338,6 +339,24 @@ def build_urdf(scenario: Scenario, path: str) -> None:
         if not os.path.isabs(fn):
             fn = os.path.normpath(os.path.join(urdf_dir, fn))
         mesh.set("filename", fn)
+
+    # the arm links collide as the capsule model that encloses their meshes (the same one
+    # the box and the planner use); pybullet would otherwise collide each mesh's convex
+    # hull, which bulges well beyond the L-shaped links
+    for link in robot.iter("link"):
+        name = link.get("name", "")
+        if not name.startswith("panda_link") or not name[len("panda_link"):].isdigit():
+            continue
+        k = int(name[len("panda_link"):])
+        if k not in LINK_CAPSULES:
+            continue
+        for col in link.findall("collision"):
+            link.remove(col)
+        for p0, p1, r in LINK_CAPSULES[k]:
+            col = _sub(link, "collision")
+            _origin(col, capsule_frame(p0, p1))
+            geo = _sub(col, "geometry")
+            _sub(geo, "capsule", radius=_fmt(r), length=_fmt(float(np.linalg.norm(np.subtract(p1, p0)))))
 
     for part in _holder_parts(scenario.holder, scenario.sample):
         _append_part(robot, part)

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import fcl
 import numpy as np
 
-from drivers.robot_model import (JOINT_ORIGINS, LINK_CAPSULES, forward_kinematics, holder_capsules,
-                                 self_collision_pairs)
+from drivers.robot_model import (JOINT_ORIGINS, LINK_CAPSULES, capsule_frame, forward_kinematics,
+                                 holder_capsules, self_collision_pairs)
 
 HOLDER_LINK = 8
 _BLOCK = 16  # rows of forward kinematics computed together
@@ -32,20 +32,6 @@ class Capsule:
     p0: np.ndarray
     p1: np.ndarray
     radius: float
-
-
-def _frame_for_capsule(p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-    """4x4 pose (in the link frame) of an fcl capsule (centred, along local z) from p0 to p1."""
-    axis = p1 - p0
-    length = float(np.linalg.norm(axis))
-    z = axis / length if length > 1e-12 else np.array([0.0, 0.0, 1.0])
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    t = np.eye(4)
-    t[:3, 0], t[:3, 1], t[:3, 2], t[:3, 3] = x, y, z, 0.5 * (p0 + p1)
-    return t
 
 
 class SelfCollisionModel:
@@ -65,7 +51,7 @@ class SelfCollisionModel:
         for p0, p1, r in holder_capsules(holder, sample):
             caps.append(Capsule(HOLDER_LINK, np.array(p0), np.array(p1), r + margin_m))
         self.capsules = tuple(caps)
-        self._local = np.array([_frame_for_capsule(c.p0, c.p1) for c in caps])  # (C, 4, 4)
+        self._local = np.array([capsule_frame(c.p0, c.p1) for c in caps])  # (C, 4, 4)
         self._objects = [fcl.CollisionObject(fcl.Capsule(c.radius, float(np.linalg.norm(c.p1 - c.p0))),
                                              fcl.Transform()) for c in caps]
         # FK frame index of each capsule: link k -> frame k, holder -> flange frame 8
