@@ -54,6 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     rb = sub.add_parser("reachability", help="the paper's reachability table in one command")
     scenario_args(rb, gui=False)
     rb.add_argument("--out", type=Path, default=Path("reachability"), help="output directory")
+    rb.add_argument("--plan-only", action="store_true", help="plan, do not execute")
     scenario_args(sub.add_parser("demo", help="the timed multi-segment demo motion"))
     cp = sub.add_parser("config", help="validate or print a scenario, or list every key")
     cp.add_argument("action", choices=("check", "show", "keys"))
@@ -185,7 +186,7 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
     from hil.reachability import sweep
 
     scenario = _load(args)
-    print(sweep(scenario, args.out))
+    print(sweep(scenario, args.out, execute=not args.plan_only))
     return 0
 
 

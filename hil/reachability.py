@@ -1,5 +1,7 @@
 """The paper's reachability study in one command: plan every gripper x trajectory combination
-and the two theoretical scene variants, and tabulate planned / potential way-points."""
+and the two theoretical scene variants, execute each plan through the arm driver (without
+injected faults: reflexes come from the box's own checks), and tabulate planned / potential
+and executed / planned way-points, with a coverage map per case."""
 
 from __future__ import annotations
 
@@ -10,8 +12,8 @@ import numpy as np
 
 from drivers.config import Scenario
 from hil.planner import plan_acquisition
-from hil.report import coverage_map, reachability_table, write_csv
-from hil.results import lon_lat, stats_row
+from hil.report import reachability_table, write_csv
+from hil.results import stats_row, waypoint_outcomes, write_run_report
 
 #: (gripper, trajectory, scene variant, the paper's reachability in %)
 CASES = (
@@ -26,33 +28,50 @@ CASES = (
 
 def case_scenario(base: Scenario, gripper: str, trajectory: str, variant: str) -> Scenario:
     return dataclasses.replace(
-        base, name=f"{base.name}-{gripper}-{trajectory}-{variant}",
+        base, name=f"{base.name}-{gripper}-{trajectory}-{variant}", faults=(),
         holder=dataclasses.replace(base.holder, gripper=gripper),
         trajectory=dataclasses.replace(base.trajectory, kind=trajectory),
         planning=dataclasses.replace(base.planning, scene=variant))
 
 
-def sweep(base: Scenario, out_dir: Path, progress: bool = True) -> str:
-    """Plan all CASES (cached plans are reused), write table.txt, table.csv and one coverage
-    map per case into ``out_dir``; returns the table text."""
+def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = True) -> str:
+    """Plan (cached plans are reused) and, with ``execute``, run all CASES; write table.txt,
+    table.csv and a run directory with journal, report and coverage map per case into
+    ``out_dir``; returns the table text."""
+    from drivers.factory import make_arm
+    from hil.acquisition import Acquisition, write_scenario
+    from hil.journal import read_journal
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows, lines = [], []
     for k, (gripper, trajectory, variant, paper) in enumerate(CASES):
         sc = case_scenario(base, gripper, trajectory, variant)
         print(f"[{k + 1}/{len(CASES)}] {gripper} gripper, {trajectory}, scene {variant}", flush=True)
-        res = plan_acquisition(sc, progress=progress, log=lambda s: print("  " + s))
-        plan = res.plan
-        row = stats_row(sc, plan, None)
+        plan = plan_acquisition(sc, progress=progress, log=lambda s: print("  " + s)).plan
+        run_dir = out_dir / f"{gripper}-{trajectory}-{variant}"
+        if run_dir.exists():
+            for f in run_dir.iterdir():
+                f.unlink()
+        run_dir.mkdir(exist_ok=True)
+        write_scenario(sc, run_dir / "scenario.toml")
+        outcomes = None
+        if execute:
+            with make_arm(sc) as arm:
+                Acquisition(sc, plan, arm, run_dir, log=lambda s: print("  " + s), progress=progress).run()
+            outcomes = waypoint_outcomes(plan, read_journal(run_dir / "journal.jsonl"))
+            write_run_report(run_dir, sc, plan)
+        row = stats_row(sc, plan, outcomes)
         rows.append(row)
+        ex = "" if row.executed is None else (f" {row.executed} / {row.planned} "
+                                             f"({100.0 * row.executed / max(row.planned, 1):.1f} %) |")
         lines.append(f"| {gripper} | {trajectory} | {variant} | {row.planned} / {row.potential} "
-                     f"({100.0 * row.planned / row.potential:.1f} %) | {paper:.1f} % |")
-        lon, lat = lon_lat(plan.directions)
-        status = np.array(["planned" if s == "planned" else "unreachable" for s in plan.status])
-        coverage_map(out_dir / f"coverage-{gripper}-{trajectory}-{variant}.png", lon, lat, status,
-                     f"planned: {gripper} gripper, {trajectory}, {variant} scene")
+                     f"({100.0 * row.planned / row.potential:.1f} %) | {paper:.1f} % |{ex}")
     write_csv(out_dir / "table.csv", rows)
-    text = ("| gripper | trajectory | scene | planned / potential | paper |\n|---|---|---|---|---|\n"
-            + "\n".join(lines))
+    head = "| gripper | trajectory | scene | planned / potential | paper |"
+    rule = "|---|---|---|---|---|"
+    if execute:
+        head, rule = head + " executed / planned |", rule + "---|"
+    text = head + "\n" + rule + "\n" + "\n".join(lines)
     (out_dir / "table.txt").write_text(text + "\n\n" + reachability_table(rows) + "\n")
     return text
