@@ -59,10 +59,9 @@ def _worker_objects(scenario: Scenario):
     from hil.ik import ArmKinematics
     from hil.scene import PlanningScene
 
-    key = id(scenario)
-    if _WORKER.get("key") != key:
+    if _WORKER.get("scenario") != scenario:  # built once per process and scenario
         _WORKER.clear()
-        _WORKER.update(key=key, kin=ArmKinematics(scenario), scene=PlanningScene(scenario))
+        _WORKER.update(scenario=scenario, kin=ArmKinematics(scenario), scene=PlanningScene(scenario))
     return _WORKER["kin"], _WORKER["scene"]
 
 

@@ -49,8 +49,8 @@ import fcl
 import numpy as np
 
 from drivers.lab_geometry import LabBox, static_boxes
-from drivers.robot_model import (JOINT_ORIGINS, LINK_CAPSULES, base_transform, holder_capsules, limits_for,
-                                 self_collision_pairs, transform)
+from drivers.robot_model import (JOINT_ORIGINS, LINK_CAPSULES, base_transform, capsule_frame, holder_capsules,
+                                 limits_for, self_collision_pairs, transform)
 
 __all__ = ["PlanningScene", "Obstacle", "ArmCapsule", "VARIANTS", "HOLDER_LINK", "BEAM_LINKS"]
 
@@ -110,20 +110,6 @@ class ArmCapsule:
 
 def _link_name(link: int) -> str:
     return "holder" if link == HOLDER_LINK else f"link {link}"
-
-
-def _capsule_frame(p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-    """Pose (4x4, in the link frame) of an fcl capsule (centred, axis = local z) from p0 to p1."""
-    axis = p1 - p0
-    length = float(np.linalg.norm(axis))
-    z = axis / length if length > _EPS else np.array([0.0, 0.0, 1.0])
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    t = np.eye(4)
-    t[:3, 0], t[:3, 1], t[:3, 2], t[:3, 3] = x, y, z, 0.5 * (p0 + p1)
-    return t
 
 
 def _fcl_tf(t: np.ndarray) -> fcl.Transform:
@@ -265,7 +251,7 @@ class PlanningScene:
         pts = np.ones((n, 4, 3))  # homogeneous p0, p1, midpoint per capsule, in the link frame
         pts[:, :3, 0], pts[:, :3, 1], pts[:, :3, 2] = p0s, p1s, 0.5 * (p0s + p1s)
         self._cap_pts = pts
-        self._cap_local = np.array([_capsule_frame(a, b) for a, b in zip(p0s, p1s)])  # (n, 4, 4)
+        self._cap_local = np.array([capsule_frame(a, b) for a, b in zip(p0s, p1s)])  # (n, 4, 4)
         radius = np.array([c.radius_m for c in caps])
         self._r_obs = radius + pad
         self._r_self = radius + self.self_collision_padding_m
