@@ -218,6 +218,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except ArmError as exc:
         print(f"arm error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:  # unwritable run or cache directory, full disk, ...
+        print(f"error: {exc.strerror or exc}: {exc.filename or ''}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted; the journal keeps everything recorded so far (hil run --resume)", file=sys.stderr)
         return 130
