@@ -227,6 +227,55 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class CamerasConfig:
+    backend: str = _f("none", "", "depth cameras: sim (rendered from the pybullet lab), realsense (pyrealsense2), "
+                      "or none", choices=("sim", "realsense", "none"))
+    positions_m: tuple[tuple[float, ...], ...] = _f(((0.9, -1.1, 0.7), (-1.0, -1.1, 0.7)), "m",
+        "camera positions in the lab frame, one row per camera", -20.0, 20.0, length=3)
+    look_at_m: tuple[tuple[float, ...], ...] = _f(((0.0, -0.45, 0.0), (0.0, -0.45, 0.0)), "m",
+        "point each camera looks at (lab frame), one row per camera", -20.0, 20.0, length=3)
+    width_px: int = _f(212, "px", "depth image width (a D435 mode: 1280, 848, 640, 480, 424, 212 ...)", 16, 1280)
+    height_px: int = _f(120, "px", "depth image height (D435: 720, 480, 360, 270, 240, 120 ...)", 16, 720)
+    hfov_deg: float = _f(87.0, "deg", "horizontal field of view (D435 depth: 87 deg)", 10.0, 170.0)
+    vfov_deg: float = _f(58.0, "deg", "vertical field of view (D435 depth: 58 deg)", 10.0, 170.0)
+    fps: float = _f(30.0, "1/s", "frame rate the monitor works at (the D435 delivers up to 90)", 1.0, 300.0)
+    min_range_m: float = _f(0.28, "m", "closer than this a pixel is invalid (D435 min-Z at full resolution)",
+                            0.0, 5.0)
+    max_range_m: float = _f(4.0, "m", "farther than this a pixel is invalid", 0.1, 20.0)
+    noise_per_m2: float = _f(0.002, "1/m", "depth noise std = noise_per_m2 * z^2 (D435 RMS error, about 2 % at "
+                             "2 m for a subpixel of 0.08)", 0.0, 1.0)
+    dropout: float = _f(0.01, "", "fraction of pixels randomly invalid (0)", 0.0, 0.9)
+    serials: tuple[str, ...] = field(default=(), metadata={
+        "unit": "", "doc": "realsense backend: device serial numbers, one per camera (empty: the first found)"})
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    enabled: bool = _f(True, "", "run the point-cloud collision monitor alongside execution when cameras exist")
+    safety_distance_m: float = _f(0.05, "m", "stop when an unexpected point is closer than this to a link", 0.0, 1.0)
+    horizon_s: float = _f(0.3, "s", "look-ahead along the remaining timed trajectory", 0.0, 5.0)
+    self_filter_offset_m: float = _f(0.03, "m", "self-filter padding added to every link capsule radius", 0.0, 0.5)
+    self_filter_scale: float = _f(1.1, "", "self-filter scale of every link capsule radius", 1.0, 3.0)
+    static_margin_m: float = _f(0.03, "m", "points this close to a known lab object are the lab, not intruders",
+                                0.0, 0.5)
+    voxel_m: float = _f(0.01, "m", "voxel size of the downsampled cloud", 0.001, 0.2)
+    min_cluster_points: int = _f(3, "", "flagged points needed near each other (noise rejection)", 1, 1000)
+    max_frame_age_s: float = _f(0.15, "s", "a frame older than this (camera stalled) stops the arm", 0.001, 10.0)
+    workspace_min_m: tuple[float, ...] = _f((-1.0, -1.2, -0.45), "m", "crop box lower corner (lab frame)",
+                                            -20.0, 20.0, length=3)
+    workspace_max_m: tuple[float, ...] = _f((1.0, 0.6, 1.2), "m", "crop box upper corner (lab frame)",
+                                            -20.0, 20.0, length=3)
+    clear_wait_s: float = _f(2.0, "s", "after a stop: how long the workspace must stay clear before resuming",
+                             0.0, 3600.0)
+    on_stop: str = _f("resume", "", "after a stop: resume at the current way-point once clear, or abort the run",
+                      choices=("resume", "abort"))
+    max_wait_s: float = _f(60.0, "s", "after a stop: give up (abort) if the workspace is not clear by then",
+                           0.0, 86400.0)
+    debug_dir: str = _f("", "", "write the filtered cloud (PLY) and an image of the flagged points for every stop "
+                        "here (empty: the run directory's monitor/ when a run, else nothing)")
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = _f("default", "", "scenario name")
     seed: int = _f(0, "", "seed of every random process of the run", 0, 2**63 - 1)
@@ -245,6 +294,8 @@ class Scenario:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    cameras: CamerasConfig = field(default_factory=CamerasConfig)
+    monitor: MonitorConfig = field(default_factory=MonitorConfig)
 
 
 # ---------------------------------------------------------------------------------------
@@ -254,6 +305,7 @@ _SECTIONS = {f.name: f.type for f in dataclasses.fields(Scenario)}
 _HINTS_CACHE: dict[type, dict[str, Any]] = {}
 _FLOATS = tuple[float, ...]
 _FLOAT_ROWS = tuple[tuple[float, ...], ...]
+_STRINGS = tuple[str, ...]
 _FAULTS = tuple[FaultConfig, ...]
 
 
@@ -376,6 +428,11 @@ def _convert(key: str, value: Any, hint: Any, f: dataclasses.Field, problems: li
             return None
         out = [_check_number(f"{key}[{i}]", v, float, f, problems) for i, v in enumerate(value)]
         return None if any(o is None for o in out) else tuple(out)
+    if hint == _STRINGS:
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            problems.append(f"{key} = {_short(value)}: wrong type ({_kind(value)}), expected a list of strings")
+            return None
+        return tuple(value)
     if hint == _FLOAT_ROWS:
         if not isinstance(value, (list, tuple)) or not value:
             problems.append(f"{key} = {_short(value)}: wrong type ({_kind(value)}), expected {_expected(f, hint)}")
@@ -641,6 +698,21 @@ def check_geometry(s: Scenario) -> list[str]:
                      f"ceiling at z = {ceiling:.3f} m")
 
     # names
+    cam = s.cameras
+    if len(cam.positions_m) != len(cam.look_at_m):
+        p.append(f"cameras.look_at_m: {len(cam.look_at_m)} rows, but cameras.positions_m has {len(cam.positions_m)}; "
+                 f"give one look-at point per camera")
+    for k, (pos, at) in enumerate(zip(cam.positions_m, cam.look_at_m)):
+        if math.dist(pos, at) < 1e-3:
+            p.append(f"cameras.look_at_m[{k}] = {list(at)}: the camera cannot look at its own position")
+    if cam.serials and len(cam.serials) != len(cam.positions_m):
+        p.append(f"cameras.serials = {list(cam.serials)}: give one serial per camera ({len(cam.positions_m)})")
+    if cam.min_range_m >= cam.max_range_m:
+        p.append(f"cameras.min_range_m = {cam.min_range_m}: must be below cameras.max_range_m = {cam.max_range_m}")
+    mon = s.monitor
+    if any(a >= b for a, b in zip(mon.workspace_min_m, mon.workspace_max_m)):
+        p.append(f"monitor.workspace_min_m = {list(mon.workspace_min_m)}: must be below monitor.workspace_max_m = "
+                 f"{list(mon.workspace_max_m)} on every axis")
     if s.driver.arm not in ARM_DRIVERS:
         p.append(f"driver.arm = {s.driver.arm!r}: unknown arm driver, allowed: {', '.join(ARM_DRIVERS)}")
     for i, fc in enumerate(s.faults):
@@ -680,7 +752,8 @@ def iter_keys(cls: type = Scenario, prefix: str = "") -> typing.Iterator[tuple[s
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore
             tname = {float: "float", int: "int", bool: "bool", str: "string",
                      tuple[float, ...]: f"float[{f.metadata.get('length')}]",
-                     tuple[tuple[float, ...], ...]: f"float[][{f.metadata.get('length')}]"}[hint]
+                     tuple[tuple[float, ...], ...]: f"float[][{f.metadata.get('length')}]",
+                     tuple[str, ...]: "string[]"}[hint]
             doc = f.metadata.get("doc", "")
             allowed = _describe_allowed(f, hint) if (f.metadata.get("choices") or f.metadata.get("lo") is not None) else ""
             yield (prefix + f.name, tname, default, f.metadata.get("unit", ""), doc + (f" ({allowed})" if allowed else ""))
