@@ -155,8 +155,9 @@ class BoxConfig:
 class FaultConfig:
     """One scheduled fault. Trigger: ``at_s`` (box time) or ``motion`` + ``after_s``."""
 
-    kind: str = _f("reflex", "", "reflex, lost_commands, joint_offset, external_force or user_stop",
-                   choices=("reflex", "lost_commands", "joint_offset", "external_force", "user_stop"))
+    kind: str = _f("reflex", "", "reflex, lost_commands, joint_offset, external_force, user_stop or obstacle "
+                   "(an object entering the lab)",
+                   choices=("reflex", "lost_commands", "joint_offset", "external_force", "user_stop", "obstacle"))
     at_s: float = _f(-1.0, "s", "box time of the fault (-1: use motion/after_s)", -1.0, 1e7)
     motion: int = _f(-1, "", "0-based index of the motion the fault happens in (-1: use at_s)", -1, 10**7)
     after_s: float = _f(0.0, "s", "time into that motion: the fault hits the command due then", 0.0, 1e5)
@@ -168,7 +169,15 @@ class FaultConfig:
     link: int = _f(7, "", "link 1..7 the force acts on (kind=external_force)", 1, 7)
     force_n: tuple[float, ...] = _f((0.0, 0.0, 0.0), "N", "force in the lab frame (kind=external_force)",
                                     -1e4, 1e4, length=3)
-    duration_s: float = _f(0.1, "s", "how long the force or user stop lasts", 0.0, 1e5)
+    duration_s: float = _f(0.1, "s", "how long the force, user stop or obstacle lasts (obstacle: 0 = stays)",
+                           0.0, 1e5)
+    shape: str = _f("box", "", "obstacle shape: box, or rod (a cylinder along lab z)", choices=("box", "rod"))
+    size_m: tuple[float, ...] = _f((0.08, 0.08, 0.08), "m",
+                                   "obstacle size: box (x, y, z); rod (diameter, length, unused)", 0.001, 5.0, length=3)
+    position_m: tuple[float, ...] = _f((0.0, 0.0, 0.0), "m", "obstacle centre when it appears (lab frame)",
+                                       -20.0, 20.0, length=3)
+    velocity_m_s: tuple[float, ...] = _f((0.0, 0.0, 0.0), "m/s", "obstacle velocity after it appears (lab frame)",
+                                         -10.0, 10.0, length=3)
 
 
 @dataclass(frozen=True)

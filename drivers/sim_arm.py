@@ -5,6 +5,8 @@ from __future__ import annotations
 import time
 from typing import Optional
 
+import numpy as np
+
 from drivers.base import ArmDriver, ArmState, CollisionBehavior, MotionResult, RobotMode, StopCondition
 from drivers.config import Scenario
 from drivers.errors import CommandRejected, MotionAborted, RecoveryFailed, UserStopped
@@ -29,6 +31,7 @@ class SimArmDriver(ArmDriver):
         self.box = ControllerBox(scenario, self.lab, record=record)
         self.lab.set_joint_positions(self.box.q)
         self.realtime = scenario.sim.realtime
+        self._live: Optional[ArmState] = None  # the cycle a stop condition is looking at
         self._wall0, self._sim0 = time.monotonic(), self.box.time_s
 
     def _pace(self) -> None:
@@ -41,15 +44,28 @@ class SimArmDriver(ArmDriver):
     def read_state(self) -> ArmState:
         return self.box.state()
 
+    def live_state(self) -> tuple[float, "np.ndarray"]:
+        """(time s, joint positions rad) of the cycle being evaluated: during ``execute``
+        with a stop condition, the cycle the condition is called for (the box commits
+        cycles in blocks); otherwise the box's committed state. Sim cameras render this."""
+        st = self._live if self._live is not None else self.box.state()
+        return st.time_s, st.q
+
     def set_collision_behavior(self, behavior: CollisionBehavior) -> None:
         self.box.set_collision_behavior(behavior)
 
     def execute(self, trajectory: JointTrajectory,
                 stop_condition: Optional[StopCondition] = None) -> MotionResult:
+        wrapped = None
+        if stop_condition is not None:
+            def wrapped(st: ArmState) -> Optional[str]:
+                self._live = st
+                return stop_condition(st)
         self.box.start_motion()
         try:
-            out = self.box.stream(trajectory.positions, finished=True, stop_condition=stop_condition)
+            out = self.box.stream(trajectory.positions, finished=True, stop_condition=wrapped)
         finally:
+            self._live = None
             self.lab.set_joint_positions(self.box.q)
             self._pace()
         state = self.box.state()

@@ -148,10 +148,13 @@ class ControllerBox:
         self._user_stop_until = -1
         self._user_stop_s = 0.0
         self._forces: list[tuple[int, int, int, np.ndarray]] = []  # (start, end, link, force)
+        self._lab_events: list[tuple[int, int, str, tuple]] = []  # (cycle, seq, action, args)
+        self._event_seq = 0
         self.faults = [_Fault(f) for f in scenario.faults]
         for f in self.faults:
             if f.spec.at_s >= 0:
                 f.cycle = int(round(f.spec.at_s / DT))
+                self._schedule_obstacle(f)
         self.events: list[str] = []
         self.record = record
         self._log_parts: list[CycleLog] = []
@@ -227,6 +230,58 @@ class ControllerBox:
         elif fault.motion == self.motion_index and self.mode == RobotMode.MOVE:
             f.cycle = self._motion_start + int(round(fault.after_s / DT))
         self.faults.append(f)
+        self._schedule_obstacle(f)
+
+    # ------------------------------------------------------------------ lab events
+    def _schedule_obstacle(self, f: "_Fault") -> None:
+        """Turn an obstacle fault with a known trigger cycle into lab events: it appears,
+        moves every 10 cycles with its velocity, and leaves after its duration (0: stays)."""
+        if f.spec.kind != "obstacle" or f.cycle < 0 or f.done:
+            return
+        f.done = True
+        if self.lab is None:
+            self.log("fault: obstacle ignored (no lab)")
+            return
+        sp = f.spec
+        name = f"intruder{self._event_seq}"
+        self._add_event(f.cycle, "add", (name, sp.shape, sp.size_m, sp.position_m))
+        span = int(round(sp.duration_s / DT)) if sp.duration_s > 0 else 0
+        if any(sp.velocity_m_s):
+            moving = span if span > 0 else int(round(10.0 / DT))  # a moving obstacle without end: 10 s
+            for k in range(10, moving, 10):
+                pos = tuple(np.add(sp.position_m, np.multiply(sp.velocity_m_s, k * DT)))
+                self._add_event(f.cycle + k, "move", (name, pos))
+        if span > 0:
+            self._add_event(f.cycle + span, "remove", (name,))
+
+    def _add_event(self, cycle: int, action: str, args: tuple) -> None:
+        self._lab_events.append((cycle, self._event_seq, action, args))
+        self._event_seq += 1
+        self._lab_events.sort()
+
+    def _next_event_cycle(self) -> int:
+        return self._lab_events[0][0] if self._lab_events else 1 << 62
+
+    def _apply_lab_events(self, upto_cycle: int) -> None:
+        """Carry out every lab event due at or before ``upto_cycle``."""
+        while self._lab_events and self._lab_events[0][0] <= upto_cycle:
+            cycle, _, action, args = self._lab_events.pop(0)
+            name = args[0]
+            if action == "add":
+                _, shape, size, pos = args
+                if shape == "box":
+                    self.lab.add_box(name, tuple(0.5 * np.asarray(size)), tuple(pos))
+                else:
+                    self.lab.add_cylinder(name, size[0] / 2, size[1], tuple(pos))
+                self.events.append(f"[t={cycle * DT:9.3f} s] fault: obstacle {name} ({shape} {list(size)} m) "
+                                   f"appears at {np.round(pos, 3).tolist()} m")
+            elif action == "move":
+                if name in self.lab.obstacles:
+                    self.lab.move_body(name, tuple(args[1]))
+            elif action == "remove":
+                if name in self.lab.obstacles:
+                    self.lab.remove_body(name)
+                    self.events.append(f"[t={cycle * DT:9.3f} s] fault: obstacle {name} removed")
 
     # ------------------------------------------------------------------ idle time
     def idle(self, duration_s: float) -> None:
@@ -236,6 +291,7 @@ class ControllerBox:
         if self.mode == RobotMode.MOVE:
             raise CommandRejected("idle during a motion", self.mode.name, self.errors)
         end = self.cycle + int(round(duration_s / DT))
+        self._apply_lab_events(end)
         for f in self.faults:  # joint offsets that fall into idle time still happen
             if not f.done and 0 <= f.cycle < end and f.spec.kind == "joint_offset":
                 self.offset[f.spec.joint - 1] += f.spec.offset_rad
@@ -263,6 +319,7 @@ class ControllerBox:
         for f in self.faults:
             if not f.done and f.cycle < 0 and f.spec.motion == self.motion_index:
                 f.cycle = self._motion_start + int(round(f.spec.after_s / DT))
+                self._schedule_obstacle(f)
         self.log(f"Move: motion {self.motion_index} started (joint position, joint impedance)")
 
     def stream(self, commands: np.ndarray, missing: Optional[np.ndarray] = None, finished: bool = True,
@@ -292,6 +349,9 @@ class ControllerBox:
         pos = 0
         while pos < total:
             m = min(CHUNK, total - pos)
+            if self._lab_events:  # the lab changes at an event: split the block there
+                self._apply_lab_events(self.cycle + 1)
+                m = max(1, min(m, self._next_event_cycle() - (self.cycle + 1)))
             out = self._chunk(commands[pos:pos + m], miss_all[pos:pos + m], stop_condition)
             if out is not None:
                 return MotionOutcome(out.status, min(n, pos + out.consumed), out.errors, out.cycle, out.time_s,
@@ -568,6 +628,7 @@ class ControllerBox:
         self.dq[:] = 0.0
         self.ddq[:] = 0.0
         self.cycle = int(cyc[-1])
+        self._apply_lab_events(self.cycle)  # lab changes during braking take effect at rest
         self.self_collision.reset()
         if self.contacts is not None:
             self.contacts.reset()
