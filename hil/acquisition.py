@@ -48,7 +48,28 @@ Log = Callable[[str], None]
 
 
 class RunError(Exception):
-    """A run cannot go on as asked (e.g. resuming with a different plan)."""
+    """A run cannot go on as asked: ``exit_code`` 2 for bad input (resuming with another
+    plan), 1 when the run itself ended (the monitor's abort policy after a stop)."""
+
+    def __init__(self, message: str, exit_code: int = 1):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+class MonitorStopped(Exception):
+    """The collision monitor braked the arm; ``reason`` and ``decision`` say why."""
+
+    def __init__(self, reason: str, decision):
+        super().__init__(reason)
+        self.reason, self.decision = reason, decision
+
+
+class NoPath(Exception):
+    """No collision-free path from where the arm is to where it must go."""
+
+
+#: Monitor stops tolerated on the way to one target before the run gives up on it.
+MAX_STOPS_PER_TARGET = 5
 
 
 @dataclass(frozen=True)
@@ -109,7 +130,7 @@ class Acquisition:
     """
 
     def __init__(self, scenario: Scenario, plan: Plan, arm: ArmDriver, run_dir: Path, scene=None,
-                 log: Log = print, progress: bool = True):
+                 log: Log = print, progress: bool = True, guard=None):
         from hil.ik import ArmKinematics
         from hil.scene import PlanningScene
 
@@ -120,12 +141,89 @@ class Acquisition:
         self.home = home_rad(scenario)
         self.log, self.progress = log, progress
         self._live_seed = scenario.seed * 7919 + 17
+        self.guard = guard  # a hil.guard.MonitorGuard, or None: no collision monitor
+        self.stops = 0
 
     # -------------------------------------------------------------- motions
     def _move(self, path: np.ndarray) -> None:
-        """Time ``path`` piece by piece and execute it (raises MotionAborted on a reflex)."""
+        """Time ``path`` piece by piece and execute it, guarded by the monitor if there is one.
+        Raises MotionAborted on a reflex and MonitorStopped when the monitor braked the arm."""
         traj = time_path(path, self.limits, self.scenario.speed_factor)
-        self.arm.execute(traj)
+        if self.guard is None:
+            self.arm.execute(traj)
+            return
+        res = self.arm.execute(traj, self.guard.condition(traj))
+        if not res.completed:
+            raise MonitorStopped(res.stop_reason or "stopped", self.guard.last_decision)
+
+    def _move_to(self, journal: Journal, waypoint: int, target: np.ndarray,
+                 path: Optional[np.ndarray] = None) -> None:
+        """Bring the arm to ``target`` (along ``path`` if given, else a live plan), waiting
+        out monitor stops as the config says. Raises NoPath, MotionAborted or RunError."""
+        for _ in range(MAX_STOPS_PER_TARGET + 1):
+            if path is None:
+                path = self._live_path(self.arm.read_state().q, target)
+                if path is None:
+                    raise NoPath(f"no collision-free path to {'homing' if waypoint < 0 else waypoint}")
+            try:
+                self._move(path)
+                return
+            except MonitorStopped as stop:
+                self._after_stop(journal, waypoint, stop)
+                path = None  # resume from where the arm came to rest
+        raise RunError(f"more than {MAX_STOPS_PER_TARGET} monitor stops on the way to way-point {waypoint}")
+
+    def _after_stop(self, journal: Journal, waypoint: int, stop: MonitorStopped) -> None:
+        """Journal a monitor stop, write what the monitor saw, wait for the workspace to
+        clear (monitor.clear_wait_s), then return to resume, or raise RunError to abort."""
+        mc = self.scenario.monitor
+        self.stops += 1
+        st = self.arm.read_state()
+        dec = stop.decision
+        fields = dict(waypoint=waypoint, reason=stop.reason, time_s=st.time_s, q_rest=st.q)
+        if dec is not None:
+            fields.update(distance_m=dec.distance_m, link=dec.link, point=dec.point, seen_at_s=dec.time_s)
+        # the clearance once at rest, as the monitor sees it now
+        try:
+            rest = self.guard.check(st, np.asarray(st.q)[None])
+            fields["clearance_at_rest_m"] = rest.distance_m
+        except Exception as exc:  # the camera that stopped us may still be down
+            fields["clearance_at_rest_m"] = None
+            fields["rest_check_error"] = f"{type(exc).__name__}: {exc}"
+        rec = journal.write("monitor_stop", **fields)
+        self.log(f"  monitor stop on the way to way-point {waypoint}: {stop.reason}")
+        debug = Path(mc.debug_dir) if mc.debug_dir else self.run_dir / "monitor"
+        if dec is not None:
+            try:
+                self.guard.monitor.write_debug(dec, debug, f"stop{self.stops:03d}")
+            except Exception as exc:  # seeing what it saw must never hide the stop itself
+                journal.write("monitor_debug_error", error=f"{type(exc).__name__}: {exc}")
+        if mc.on_stop == "abort":
+            journal.write("aborted", reason=f"monitor stop ({rec['reason']}); monitor.on_stop = abort")
+            raise RunError(f"monitor stop ({stop.reason}); monitor.on_stop = 'abort' ends the run "
+                           f"(everything so far is in the journal; hil run --resume continues)")
+        t0 = st.time_s
+        clear_since = None
+        while True:
+            self.arm.wait(self.guard.period_s)
+            now = self.arm.read_state()
+            try:
+                frames = [c.read() for c in self.guard.cameras]
+                clear = self.guard.monitor.workspace_clear(frames, now.q, now.time_s)
+            except Exception:
+                clear = False  # fail closed: no picture, no resume
+            if clear:
+                clear_since = now.time_s if clear_since is None else clear_since
+                if now.time_s - clear_since >= mc.clear_wait_s:
+                    journal.write("monitor_clear", waypoint=waypoint, time_s=now.time_s,
+                                  waited_s=now.time_s - t0)
+                    return
+            else:
+                clear_since = None
+            if now.time_s - t0 > mc.max_wait_s:
+                journal.write("aborted", reason=f"workspace not clear after monitor.max_wait_s = {mc.max_wait_s} s")
+                raise RunError(f"the workspace did not clear within monitor.max_wait_s = {mc.max_wait_s} s; "
+                               f"run stopped (hil run --resume continues)")
 
     def _live_path(self, q0: np.ndarray, q1: np.ndarray) -> Optional[np.ndarray]:
         from hil.segments import plan_segment
@@ -150,12 +248,11 @@ class Acquisition:
             self.arm.automatic_error_recovery()
             st = self.arm.read_state()
             journal.write("recovery", q_after=st.q, time_s=st.time_s)
-            path = self._live_path(st.q, self.home)
-            if path is None:
-                raise ArmError(f"no collision-free path from the recovered pose {np.round(st.q, 4).tolist()} "
-                               f"to homing; stopping the run")
             try:
-                self._move(path)
+                self._move_to(journal, -1, self.home)
+            except NoPath:
+                raise ArmError(f"no collision-free path from the recovered pose {np.round(st.q, 4).tolist()} "
+                               f"to homing; stopping the run") from None
             except MotionAborted as again:
                 journal.write("reflex", waypoint=-1, errors=list(again.errors.names), time_s=again.time_s,
                               detail=again.detail)
@@ -173,7 +270,7 @@ class Acquisition:
         for r in records:
             if r["type"] == "start" and (r.get("env_id"), r.get("request_id")) != (plan.env_id, plan.request_id):
                 raise RunError(f"{journal_path} belongs to another plan (env {str(r.get('env_id'))[:12]}, request "
-                               f"{str(r.get('request_id'))[:12]}); it cannot be resumed with this one")
+                               f"{str(r.get('request_id'))[:12]}); it cannot be resumed with this one", exit_code=2)
         done = recorded_waypoints(records)
         order = [int(i) for i in plan.order]
         reflexes = sum(1 for r in records if r["type"] == "reflex")
@@ -188,20 +285,18 @@ class Acquisition:
                     wp = order[k]
                     piece = plan.pieces[k]
                     q_now = self.arm.read_state().q
-                    if on_plan and prev_k == k - 1:
-                        path = piece.waypoints
-                    elif k == 0 and np.allclose(q_now, plan.start_q, atol=1e-9):
+                    if (on_plan and prev_k == k - 1) or (k == 0 and np.allclose(q_now, plan.start_q, atol=1e-9)):
                         path = piece.waypoints
                     else:  # after a recovery or on resume: plan into the original plan
-                        path = self._live_path(q_now, plan.q[wp])
-                        if path is None:
-                            journal.write("failed", waypoint=wp, reason="no path from the current pose")
-                            self.log(f"  way-point {wp}: no path from the current pose; skipped")
-                            on_plan = False
-                            bar.update()
-                            continue
+                        path = None
                     try:
-                        self._move(path)
+                        self._move_to(journal, wp, plan.q[wp], path)
+                    except NoPath:
+                        journal.write("failed", waypoint=wp, reason="no path from the current pose")
+                        self.log(f"  way-point {wp}: no path from the current pose; skipped")
+                        on_plan = False
+                        bar.update()
+                        continue
                     except MotionAborted as exc:
                         reflexes += 1
                         if reflexes > self.scenario.run.max_recoveries:
@@ -219,5 +314,6 @@ class Acquisition:
             executed = sum(1 for r in records if r["type"] == "exposure" and r.get("use"))
             failed = sum(1 for r in records if r["type"] == "failed")
             complete = all(i in done for i in order)
-            journal.write("done", planned=len(order), executed=executed, failed=failed, reflexes=reflexes)
+            journal.write("done", planned=len(order), executed=executed, failed=failed, reflexes=reflexes,
+                          monitor_stops=self.stops)
         return RunSummary(self.run_dir, len(order), executed, failed, reflexes, complete)

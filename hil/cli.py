@@ -151,7 +151,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         try:
             summary = Acquisition(scenario, plan, arm, run_dir).run(resume=bool(args.resume))
         except RunError as exc:
-            raise UsageError(str(exc)) from None
+            if exc.exit_code == 2:
+                raise UsageError(str(exc)) from None
+            print(f"run stopped: {exc}", file=sys.stderr)
+            write_run_report(run_dir, scenario, plan)
+            return 1
         finally:
             log = arm.event_log()
             if log:
