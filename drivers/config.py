@@ -239,7 +239,7 @@ class RunConfig:
 class CamerasConfig:
     backend: str = _f("none", "", "depth cameras: sim (rendered from the pybullet lab), realsense (pyrealsense2), "
                       "or none", choices=("sim", "realsense", "none"))
-    positions_m: tuple[tuple[float, ...], ...] = _f(((0.9, -1.1, 0.7), (-1.0, -1.1, 0.7)), "m",
+    positions_m: tuple[tuple[float, ...], ...] = _f(((0.9, -0.95, 0.7), (-1.0, -0.95, 0.7)), "m",
         "camera positions in the lab frame, one row per camera", -20.0, 20.0, length=3)
     look_at_m: tuple[tuple[float, ...], ...] = _f(((0.0, -0.45, 0.0), (0.0, -0.45, 0.0)), "m",
         "point each camera looks at (lab frame), one row per camera", -20.0, 20.0, length=3)
@@ -263,7 +263,9 @@ class MonitorConfig:
     enabled: bool = _f(True, "", "run the point-cloud collision monitor alongside execution when cameras exist")
     safety_distance_m: float = _f(0.05, "m", "stop when an unexpected point is closer than this to a link", 0.0, 1.0)
     horizon_s: float = _f(0.3, "s", "look-ahead along the remaining timed trajectory", 0.0, 5.0)
-    self_filter_offset_m: float = _f(0.03, "m", "self-filter padding added to every link capsule radius", 0.0, 0.5)
+    self_filter_offset_m: float = _f(0.015, "m", "self-filter padding added to every link capsule radius "
+                                     "(with the scale: a band of 1.7 to 2.6 cm, below the 3 cm an object must be seen at)",
+                                     0.0, 0.5)
     self_filter_scale: float = _f(1.1, "", "self-filter scale of every link capsule radius", 1.0, 3.0)
     static_margin_m: float = _f(0.03, "m", "points this close to a known lab object are the lab, not intruders",
                                 0.0, 0.5)
@@ -714,6 +716,11 @@ def check_geometry(s: Scenario) -> list[str]:
     for k, (pos, at) in enumerate(zip(cam.positions_m, cam.look_at_m)):
         if math.dist(pos, at) < 1e-3:
             p.append(f"cameras.look_at_m[{k}] = {list(at)}: the camera cannot look at its own position")
+    for k, pos in enumerate(cam.positions_m):
+        if (abs(pos[0] - hx) > lab.hutch_size_m[0] / 2 or abs(pos[1] - hy) > lab.hutch_size_m[1] / 2
+                or not lab.hutch_floor_z_m < pos[2] < lab.hutch_floor_z_m + lab.hutch_size_m[2]):
+            p.append(f"cameras.positions_m[{k}] = {list(pos)}: outside the hutch (centre {list(lab.hutch_centre_xy_m)}, "
+                     f"size {list(lab.hutch_size_m)}, floor {lab.hutch_floor_z_m} m)")
     if cam.serials and len(cam.serials) != len(cam.positions_m):
         p.append(f"cameras.serials = {list(cam.serials)}: give one serial per camera ({len(cam.positions_m)})")
     if cam.min_range_m >= cam.max_range_m:

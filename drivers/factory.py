@@ -18,3 +18,76 @@ def make_arm(scenario: Scenario, **kwargs) -> ArmDriver:
         raise ConfigurationError(
             "driver.arm = 'franka': the pylibfranka driver is not part of this build yet; use 'sim'")
     raise ConfigurationError(f"driver.arm = {name!r}: unknown arm driver, allowed: {', '.join(ARM_DRIVERS)}")
+
+
+# ---------------------------------------------------------------------------------------
+# depth cameras
+
+from typing import TYPE_CHECKING  # noqa: E402
+
+if TYPE_CHECKING:  # pragma: no cover
+    from drivers.depth_camera import DepthCamera
+
+
+def make_cameras(scenario: Scenario, arm=None) -> list[DepthCamera]:
+    """The depth cameras of ``scenario.cameras``, one per row of ``positions_m`` / ``look_at_m``
+    (named camera0, camera1, ...; poses from ``camera_pose_look_at``).
+
+    Backends: "none" -> []; "sim" -> ``SimDepthCamera`` rendering ``arm.lab`` (``arm`` must be a
+    ``SimArmDriver``), each frame at the arm's ``live_state()`` (time, q) where the driver has
+    it, else at the box's committed state; "realsense" -> ``RealSenseCamera`` per row, on
+    ``cameras.serials`` or the first devices found.
+
+    Raises:
+        ConfigurationError: unknown backend, "sim" without a sim arm, or a RealSense problem.
+    """
+    import warnings
+
+    from drivers.depth_camera import Intrinsics, camera_pose_look_at
+
+    cfg = scenario.cameras
+    if cfg.backend == "none":
+        return []
+    poses = [camera_pose_look_at(p, t) for p, t in zip(cfg.positions_m, cfg.look_at_m)]
+    if cfg.backend == "sim":
+        from drivers.sim_depth_camera import SimDepthCamera, camera_seed
+
+        lab = getattr(arm, "lab", None)
+        if lab is None or not hasattr(arm, "box"):
+            raise ConfigurationError(
+                f"cameras.backend = 'sim' renders the sim arm's lab: pass the SimArmDriver as arm "
+                f"(got {type(arm).__name__}); with driver.arm = {scenario.driver.arm!r} use cameras.backend = "
+                f"'realsense' or 'none'")
+        live = getattr(arm, "live_state", None)
+        if callable(live):
+            source = live
+        else:
+            def source():
+                return arm.box.time_s, arm.box.q
+        lab_cfg = scenario.lab
+        (hx, hy), (sx, sy, sz) = lab_cfg.hutch_centre_xy_m, lab_cfg.hutch_size_m
+        z0 = lab_cfg.hutch_floor_z_m
+        for k, p in enumerate(cfg.positions_m):
+            if not (abs(p[0] - hx) < sx / 2 and abs(p[1] - hy) < sy / 2 and z0 < p[2] < z0 + sz):
+                warnings.warn(
+                    f"cameras.positions_m[{k}] = {list(p)} is outside the hutch (x {hx - sx / 2:.3f}.."
+                    f"{hx + sx / 2:.3f}, y {hy - sy / 2:.3f}..{hy + sy / 2:.3f}, z {z0:.3f}..{z0 + sz:.3f} m): "
+                    f"the sim camera sees the hutch wall from behind, not the arm", stacklevel=2)
+        intr = Intrinsics.from_fov(cfg.width_px, cfg.height_px, cfg.hfov_deg, cfg.vfov_deg)
+        return [SimDepthCamera(f"camera{k}", lab, intr, pose, cfg, camera_seed(scenario.seed, k), source)
+                for k, pose in enumerate(poses)]
+    if cfg.backend == "realsense":
+        from drivers.realsense_camera import RealSenseCamera, pick_serials
+
+        serials = pick_serials(cfg.serials, len(poses))
+        cams: list = []
+        try:
+            for k, (pose, serial) in enumerate(zip(poses, serials)):
+                cams.append(RealSenseCamera(f"camera{k}", serial, pose, cfg))
+        except BaseException:
+            for c in cams:
+                c.close()
+            raise
+        return cams
+    raise ConfigurationError(f"cameras.backend = {cfg.backend!r}: unknown depth camera backend, allowed: "
+                             f"sim, realsense, none")

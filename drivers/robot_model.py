@@ -171,18 +171,21 @@ def helix_points(holder: "HolderConfig") -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 # the box's internal collision model: capsules (p0, p1 in the link frame, radius), m
 
-#: Capsules enclosing the Panda links: one or two per link, each the smallest capsule
-#: (Nelder-Mead on its volume) around a k-means cluster of the vertices of pybullet_data's
-#: collision mesh of that link (in link k's frame), so every mesh vertex is covered. Link 8 is the holder (see holder_capsules).
+#: Capsules enclosing the Panda links: per link the smallest capsule (Nelder-Mead on its
+#: volume; two capsules on k-means clusters where that was not 20 % smaller) around every
+#: vertex of pybullet_data's visual AND collision meshes of that link, grown by the largest
+#: miss plus 1 mm. The visual meshes are the arm's real shape and stand up to 6 cm outside
+#: the simplified collision meshes, so enclosing only those would under-state the arm.
+#: Coordinates in link k's frame, m. Link 8 is the holder (see holder_capsules).
 LINK_CAPSULES: dict[int, tuple[tuple[tuple[float, float, float], tuple[float, float, float], float], ...]] = {
-    0: (((-0.0560, 0.0000, 0.0082), (0.0082, 0.0003, 0.0614), 0.1042),),
-    1: (((-0.0032, 0.0096, -0.1514), (0.0096, -0.0299, -0.1817), 0.0643), ((-0.0031, -0.0794, 0.0050), (0.0000, -0.0182, 0.0049), 0.0576),),
-    2: (((-0.0024, -0.1586, -0.0013), (0.0013, -0.1572, -0.0000), 0.0662), ((0.0000, 0.0069, 0.0131), (-0.0004, 0.0004, 0.0765), 0.0562),),
-    3: (((0.0851, 0.0470, 0.0087), (0.0891, 0.0472, -0.0001), 0.0680), ((-0.0019, -0.0006, -0.1124), (-0.0362, -0.0241, -0.0673), 0.0579),),
-    4: (((0.0077, -0.0083, 0.0112), (0.0069, -0.0104, 0.0731), 0.0557), ((-0.0823, 0.1158, 0.0001), (-0.1115, 0.0668, -0.0218), 0.0560),),
-    5: (((0.0024, 0.0650, -0.2142), (-0.0008, -0.0184, -0.2588), 0.0560), ((-0.0055, 0.0344, 0.0061), (0.0013, 0.0836, 0.0044), 0.0563),),
-    6: (((0.0239, -0.0123, 0.0052), (0.0765, 0.0045, 0.0001), 0.0789),),
-    7: (((-0.0171, -0.0170, 0.0730), (0.0339, 0.0341, 0.0770), 0.0492),),
+    0: (((-0.0560, 0.0000, 0.0082), (0.0082, 0.0003, 0.0614), 0.1052),),
+    1: (((0.0005, 0.0001, -0.1323), (-0.0018, -0.0502, -0.0091), 0.0827),),
+    2: (((0.0005, -0.1386, -0.0005), (0.0011, -0.0046, 0.0518), 0.0798),),
+    3: (((-0.0142, -0.0074, -0.0927), (0.0853, 0.0437, 0.0027), 0.0709),),
+    4: (((-0.0817, 0.0870, -0.0062), (0.0056, -0.0003, 0.0431), 0.0727),),
+    5: (((-0.0005, 0.0074, -0.2466), (-0.0004, 0.0640, -0.0009), 0.0698),),
+    6: (((0.0278, -0.0042, 0.0075), (0.0784, 0.0059, -0.0031), 0.0806),),
+    7: (((-0.0171, -0.0170, 0.0730), (0.0339, 0.0341, 0.0770), 0.0502),),
 }
 
 

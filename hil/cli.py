@@ -148,8 +148,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(f"{'cached' if res.cached else 'new'} plan: {planned}/{len(plan.status)} way-points planned, "
           f"motion {sum(sum(x.durations_s) for x in plan.pieces):.1f} s")
     with make_arm(scenario) as arm:
+        guard = _make_guard(scenario, arm)
         try:
-            summary = Acquisition(scenario, plan, arm, run_dir).run(resume=bool(args.resume))
+            summary = Acquisition(scenario, plan, arm, run_dir, guard=guard).run(resume=bool(args.resume))
         except RunError as exc:
             if exc.exit_code == 2:
                 raise UsageError(str(exc)) from None
@@ -167,6 +168,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
           f"{summary.reflexes} reflex(es); wrote {run_dir}/ (journal.jsonl, plan.json, report.txt, stats.csv, "
           f"coverage.png, box.log)")
     return 0 if summary.complete else 1
+
+
+def _make_guard(scenario: Scenario, arm):
+    """The collision monitor over the configured depth cameras, or None (no cameras, or
+    monitor.enabled = false)."""
+    if not scenario.monitor.enabled or scenario.cameras.backend == "none":
+        print("collision monitor: off" + ("" if scenario.monitor.enabled else " (monitor.enabled = false)"))
+        return None
+    from drivers.factory import make_cameras
+    from hil.guard import MonitorGuard
+    from safety.monitor import CollisionMonitor
+
+    cams = make_cameras(scenario, arm)
+    print(f"collision monitor: on, {len(cams)} {scenario.cameras.backend} camera(s) at {scenario.cameras.fps:g} fps, "
+          f"safety distance {scenario.monitor.safety_distance_m} m")
+    return MonitorGuard(CollisionMonitor(scenario), cams, scenario.cameras.fps, scenario.monitor.horizon_s)
 
 
 def _cmd_report(args: argparse.Namespace) -> int:

@@ -1,7 +1,9 @@
 """The paper's reachability study in one command: plan every gripper x trajectory combination
 and the two theoretical scene variants, execute each plan through the arm driver (without
 injected faults: reflexes come from the box's own checks), and tabulate planned / potential
-and executed / planned way-points, with a coverage map per case."""
+and executed / planned way-points, with a coverage map per case. The two theoretical variants
+(obstacles removed from the planning scene) are planned only: the simulated lab still holds
+those obstacles, as the real one would."""
 
 from __future__ import annotations
 
@@ -56,15 +58,16 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
         run_dir.mkdir(exist_ok=True)
         write_scenario(sc, run_dir / "scenario.toml")
         outcomes = None
-        if execute:
+        # the theoretical variants plan without obstacles the lab still has: plan only
+        if execute and variant == "full":
             with make_arm(sc) as arm:
                 Acquisition(sc, plan, arm, run_dir, log=lambda s: print("  " + s), progress=progress).run()
             outcomes = waypoint_outcomes(plan, read_journal(run_dir / "journal.jsonl"))
             write_run_report(run_dir, sc, plan)
         row = stats_row(sc, plan, outcomes)
         rows.append(row)
-        ex = "" if row.executed is None else (f" {row.executed} / {row.planned} "
-                                             f"({100.0 * row.executed / max(row.planned, 1):.1f} %) |")
+        ex = ((" - |" if execute else "") if row.executed is None else
+              f" {row.executed} / {row.planned} ({100.0 * row.executed / max(row.planned, 1):.1f} %) |")
         lines.append(f"| {gripper} | {trajectory} | {variant} | {row.planned} / {row.potential} "
                      f"({100.0 * row.planned / row.potential:.1f} %) | {paper:.1f} % |{ex}")
     write_csv(out_dir / "table.csv", rows)

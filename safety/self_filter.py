@@ -205,8 +205,9 @@ class SelfFilter:
         # only points in the padded bounding box of the capsules can be the arm's
         lo = np.minimum(ends[:, 0], ends[:, 1]) - self.filter_radii[:, None]
         hi = np.maximum(ends[:, 0], ends[:, 1]) + self.filter_radii[:, None]
-        near = np.all((pts >= lo.min(axis=0)) & (pts <= hi.max(axis=0)), axis=1)
-        idx = np.flatnonzero(near)
+        lo, hi = lo.min(axis=0), hi.max(axis=0)
+        x, y, z = np.ascontiguousarray(pts.T)
+        idx = np.flatnonzero((x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1]) & (z >= lo[2]) & (z <= hi[2]))
         if len(idx):
             d = segment_distances(pts[idx], ends[:, 0], ends[:, 1])
             keep[idx] = ~np.any(d <= self.filter_radii, axis=1)
