@@ -1,0 +1,145 @@
+"""The collision monitor guarding real motions in the simulated lab: objects injected into the
+hutch (rendered by the sim D435s), the box braking, and runs that must not stop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.config import FaultConfig, scenario_from_dict
+from drivers.factory import make_cameras
+from drivers.robot_model import limits_for
+from drivers.sim_arm import SimArmDriver
+from hil.guard import MonitorGuard
+from hil.timing import time_segment
+from safety.monitor import CollisionMonitor
+
+LIM = limits_for("panda")
+
+
+def rig(**extra):
+    data = {"seed": 3, "cameras": {"backend": "sim"}, **extra}
+    sc = scenario_from_dict(data)
+    drv = SimArmDriver(sc)
+    cams = make_cameras(sc, drv)
+    guard = MonitorGuard(CollisionMonitor(sc), cams, sc.cameras.fps, sc.monitor.horizon_s)
+    return sc, drv, guard
+
+
+def swing(drv, dq0=0.9, f=0.3):
+    home = drv.read_state().q
+    q1 = home.copy()
+    q1[0] += dq0  # joint 1 swings the whole arm sideways
+    return time_segment(home, q1, LIM, f).sample()
+
+
+def clearance(drv, name: str) -> float:
+    """Smallest distance (m) between the arm (links 1..7 and holder) and obstacle ``name``,
+    from pybullet's geometry: independent of the monitor."""
+    lab = drv.lab
+    body = lab.obstacles[name]
+    pts = lab.client.getClosestPoints(lab.arm_id, body, 1.0)
+    return min((p[8] for p in pts if p[3] != -1), default=1.0)
+
+
+@pytest.mark.parametrize("shape, size", [("box", (0.08, 0.08, 0.08)), ("rod", (0.01, 0.6, 0.0))])
+def test_object_moved_into_the_path_stops_the_arm_before_contact(shape, size):
+    sc, drv, guard = rig()
+    try:
+        traj = swing(drv)
+        # where link 5 (the forearm) will be at 70 % of the motion; the object slides in there
+        target = drv.lab.link_frames(traj.positions[int(0.7 * traj.n_cycles)])[5][:3, 3]
+        start = target + np.array([0.0, 0.0, 0.25]) if shape == "box" else target + np.array([0.0, -0.25, 0.0])
+        vel = (target - start) / 0.5  # arrives in 0.5 s
+        drv.box.inject(FaultConfig(kind="obstacle", shape=shape, size_m=size, motion=0, after_s=0.2,
+                                   position_m=tuple(start), velocity_m_s=tuple(vel), duration_s=0.5))
+        res = drv.execute(traj, guard.condition(traj))
+        assert not res.completed, "the monitor did not stop the arm"
+        st = drv.read_state()
+        assert np.allclose(st.dq, 0.0)
+        name = [n for n in drv.lab.obstacles if n.startswith("intruder")][0]
+        rest = clearance(drv, name)
+        dec = guard.last_decision
+        assert dec.stop and dec.distance_m < sc.monitor.safety_distance_m
+        # at rest, clear of the object by at least the margin the planner keeps (link padding)
+        assert rest >= sc.planning.link_padding_m, f"clearance at rest {rest:.3f} m"
+        assert not drv.lab.arm_contacts(st.q)
+    finally:
+        drv.close()
+
+
+def test_object_beside_the_path_does_not_stop_it():
+    sc, drv, guard = rig()
+    try:
+        traj = swing(drv)
+        # above the forearm's start: beside the path of a sideways swing at constant height
+        far = drv.lab.link_frames(traj.positions[0])[5][:3, 3] + np.array([0.0, 0.0, 0.3])
+        drv.box.inject(FaultConfig(kind="obstacle", shape="box", size_m=(0.08, 0.08, 0.08), motion=0, after_s=0.1,
+                                   position_m=tuple(far), duration_s=0.0))
+        # the object is beside the path: over the whole motion at least 2 safety distances away
+        drv.lab.add_box("probe", (0.04, 0.04, 0.04), tuple(far))
+        gaps = [min(d for d in drv.lab.arm_obstacle_distances(q, 1.0)[1:]) for q in traj.positions[::50]]
+        drv.lab.remove_body("probe")
+        drv.lab.set_joint_positions(traj.positions[0])
+        assert min(gaps) > 2 * sc.monitor.safety_distance_m
+        res = drv.execute(traj, guard.condition(traj))
+        assert res.completed, res.stop_reason
+        assert guard.updates >= int(traj.duration_s * sc.cameras.fps) - 1  # it kept looking all along
+    finally:
+        drv.close()
+
+
+def test_a_frozen_camera_stops_the_arm():
+    sc, drv, guard = rig()
+    try:
+        traj = swing(drv)
+        guard.cameras[1].read()
+        guard.cameras[1].freeze()
+        res = drv.execute(traj, guard.condition(traj))
+        assert not res.completed and "stale" in res.stop_reason
+        # it stops once the frozen frame is older than the limit (plus braking)
+        assert drv.read_state().time_s < sc.monitor.max_frame_age_s + 1.0 / sc.cameras.fps + 0.3
+    finally:
+        drv.close()
+
+
+def test_small_spherical_run_with_an_empty_hutch_has_no_stops(tmp_path):
+    from hil.acquisition import Acquisition
+    from hil.journal import read_journal
+    from hil.planner import plan_acquisition
+
+    sc = scenario_from_dict({"seed": 3, "cameras": {"backend": "sim"}, "trajectory": {"n_side": 2},
+                             "planning": {"workers": 1, "cache_dir": str(tmp_path / "cache")}})
+    plan = plan_acquisition(sc, progress=False, log=lambda s: None).plan
+    drv = SimArmDriver(sc)
+    try:
+        guard = MonitorGuard(CollisionMonitor(sc), make_cameras(sc, drv), sc.cameras.fps, sc.monitor.horizon_s)
+        summary = Acquisition(sc, plan, drv, tmp_path, log=lambda s: None, progress=False, guard=guard).run()
+    finally:
+        drv.close()
+    recs = read_journal(tmp_path / "journal.jsonl")
+    assert not [r for r in recs if r["type"] == "monitor_stop"]
+    assert summary.complete and summary.executed == summary.planned and guard.updates > 50
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["circular", "spherical"])
+def test_full_runs_with_an_empty_hutch_have_no_stops(tmp_path, kind):
+    """The whole 900-view circle and 1200-view sphere under the monitor: the self-filter
+    removes the arm, holder and sample in every pose (slow: about 10 min each)."""
+    from hil.acquisition import Acquisition
+    from hil.journal import read_journal
+    from hil.planner import plan_acquisition
+
+    sc = scenario_from_dict({"seed": 3, "cameras": {"backend": "sim"}, "trajectory": {"kind": kind},
+                             "planning": {"cache_dir": str(tmp_path / "cache")}})
+    plan = plan_acquisition(sc, progress=False, log=lambda s: None).plan
+    drv = SimArmDriver(sc)
+    try:
+        guard = MonitorGuard(CollisionMonitor(sc), make_cameras(sc, drv), sc.cameras.fps, sc.monitor.horizon_s)
+        summary = Acquisition(sc, plan, drv, tmp_path, log=lambda s: None, progress=False, guard=guard).run()
+    finally:
+        drv.close()
+    stops = [r for r in read_journal(tmp_path / "journal.jsonl") if r["type"] == "monitor_stop"]
+    assert not stops, stops[:3]
+    assert summary.complete and summary.executed == summary.planned
