@@ -23,10 +23,10 @@ capsule: the self-filter's worst case).
 
 Prints the machine, a table of the median and 95th percentile per stage, and a last line
 ``update_ms_median=... update_ms_p95=... stop_latency_ms=...`` for the configured
-resolution (212 x 120), ``moving`` case. ``stop_latency_ms`` is an ESTIMATE, not a
-measurement: one frame period (1 / cameras.fps) + the median update + the braking time
-v / a of the slowest-braking joint at the speed factor (full deceleration limit); a
-simulated measurement will replace it.
+resolution (212 x 120), ``moving`` case. ``stop_latency_ms`` is simulated: the median over
+5 runs of the box time from the first camera frame that shows a hand-sized box appearing
+in the path of a moving arm to the arm at rest (sim D435s, the monitor as the driver's stop
+condition, the box's braking).
 """
 
 from __future__ import annotations
@@ -163,6 +163,45 @@ def machine() -> str:
             f"{platform.system()} {platform.release()}")
 
 
+def measured_stop_latency(runs: int = 5) -> list[float]:
+    """Simulated latency (s) from the first camera frame that shows an object appearing in
+    the arm's path to the arm at rest: sim D435s, the monitor as the driver's stop condition,
+    the box braking. One value per run (objects at different points of the path)."""
+    from drivers.config import FaultConfig, scenario_from_dict
+    from drivers.factory import make_cameras
+    from drivers.sim_arm import SimArmDriver
+    from hil.guard import MonitorGuard
+    from hil.timing import time_segment
+
+    out = []
+    for k in range(runs):
+        sc = scenario_from_dict({"seed": 3 + k, "cameras": {"backend": "sim"}})
+        drv = SimArmDriver(sc)
+        try:
+            cams = make_cameras(sc, drv)
+            guard = MonitorGuard(CollisionMonitor(sc), cams, sc.cameras.fps, sc.monitor.horizon_s)
+            home = drv.read_state().q
+            q1 = home.copy()
+            q1[0] += 0.9
+            traj = time_segment(home, q1, limits_for(sc.robot.model), sc.speed_factor).sample()
+            frac = 0.55 + 0.05 * k
+            where = drv.lab.link_frames(traj.positions[int(frac * traj.n_cycles)])[5][:3, 3]
+            appear = 0.15 + 0.02 * k  # s into the motion
+            drv.box.inject(FaultConfig(kind="obstacle", shape="box", size_m=(0.08, 0.08, 0.08), motion=0,
+                                       after_s=appear, position_m=tuple(where), duration_s=0.0))
+            t0 = drv.read_state().time_s
+            res = drv.execute(traj, guard.condition(traj))
+            if res.completed:
+                raise RuntimeError("the monitor did not stop the arm in the latency run")
+            t_appear = t0 + appear
+            period = 1.0 / sc.cameras.fps
+            first_frame = np.ceil(t_appear / period - 1e-9) * period
+            out.append(drv.read_state().time_s - first_frame)
+        finally:
+            drv.close()
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--updates", type=int, default=200, help="updates per case (>= 200 for the record)")
@@ -175,9 +214,7 @@ def main(argv=None) -> int:
     if hasattr(o3d.utility, "set_max_threads"):
         o3d.utility.set_max_threads(1)
 
-    base = Scenario()
-    # the self-filter offset validated by tests/test_monitor.py (the default 0.03 m removes 3 cm)
-    scenario = dataclasses.replace(base, monitor=dataclasses.replace(base.monitor, self_filter_offset_m=0.015))
+    scenario = Scenario()
     monitor = CollisionMonitor(scenario)
     traj = trajectory(scenario)
     period = 1.0 / scenario.cameras.fps
@@ -209,14 +246,12 @@ def main(argv=None) -> int:
 
     stage, _, _ = results[((212, 120), "moving")]
     med, p95 = float(np.median(stage["total"])), float(np.percentile(stage["total"], 95))
-    lim = limits_for(scenario.robot.model)
-    brake = lim.dq_max * scenario.speed_factor / lim.ddq_max  # s per joint, v / a
-    j = int(np.argmax(brake))
-    latency = period * 1e3 + med + brake[j] * 1e3
+    lat = measured_stop_latency()
+    latency = float(np.median(lat)) * 1e3
     print()
-    print(f"stop latency ESTIMATE (not measured): frame period {period * 1e3:.1f} ms + median update {med:.1f} ms "
-          f"+ braking v/a of J{j + 1} {brake[j] * 1e3:.1f} ms ({lim.dq_max[j]} rad/s x {scenario.speed_factor} / "
-          f"{lim.ddq_max[j]} rad/s^2; J1 alone: {brake[0] * 1e3:.1f} ms) = {latency:.1f} ms")
+    print(f"stop latency, simulated (first frame showing the object -> arm at rest; sim D435s at "
+          f"{scenario.cameras.fps:g} fps, speed factor {scenario.speed_factor}): "
+          f"{', '.join(f'{x * 1e3:.0f}' for x in lat)} ms, median {latency:.1f} ms")
     target = "met" if p95 < 10.0 else "NOT met"
     print(f"target update < 10 ms on one core (212x120, moving): p95 {p95:.2f} ms, {target}")
     print(f"update_ms_median={med:.2f} update_ms_p95={p95:.2f} stop_latency_ms={latency:.1f}")

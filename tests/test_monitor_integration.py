@@ -143,3 +143,58 @@ def test_full_runs_with_an_empty_hutch_have_no_stops(tmp_path, kind):
     stops = [r for r in read_journal(tmp_path / "journal.jsonl") if r["type"] == "monitor_stop"]
     assert not stops, stops[:3]
     assert summary.complete and summary.executed == summary.planned
+
+
+@pytest.mark.parametrize("policy", ["resume", "abort"])
+def test_run_stop_is_journaled_then_resumed_or_aborted(tmp_path, policy):
+    from drivers.robot_model import base_transform, forward_kinematics
+    from hil.acquisition import Acquisition, RunError
+    from hil.journal import read_journal
+    from hil.planner import plan_acquisition
+    import math
+
+    base = {"seed": 3, "cameras": {"backend": "sim"}, "trajectory": {"kind": "circular", "circular_count": 12},
+            "planning": {"workers": 1, "cache_dir": str(tmp_path / "cache")},
+            "monitor": {"on_stop": policy, "clear_wait_s": 0.5}}
+    sc0 = scenario_from_dict(base)
+    plan = plan_acquisition(sc0, progress=False, log=lambda s: None).plan
+    # a hand-sized box appears early in the run's second motion, 3 cm beside the middle of the
+    # forearm where that motion starts, and is taken away again after 1.5 s
+    from drivers.robot_model import LINK_CAPSULES
+    q_start = plan.q[int(plan.order[0])]
+    fk = forward_kinematics(q_start, base_transform(sc0.lab.robot_base_xyz_m, math.radians(sc0.lab.robot_base_yaw_deg)))
+    (a, b, r), = LINK_CAPSULES[5]
+    pa, pb = (fk[5] @ np.append(a, 1))[:3], (fk[5] @ np.append(b, 1))[:3]
+    side = np.cross(pb - pa, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    spot = 0.5 * (pa + pb) + side * (r + 0.04 + 0.03)
+    sc = scenario_from_dict({**base, "faults": [{"kind": "obstacle", "motion": 1, "after_s": 0.02, "shape": "box",
+                                                 "size_m": [0.08, 0.08, 0.08], "position_m": spot.tolist(),
+                                                 "duration_s": 1.5}]})
+    drv = SimArmDriver(sc)
+    try:
+        guard = MonitorGuard(CollisionMonitor(sc), make_cameras(sc, drv), sc.cameras.fps, sc.monitor.horizon_s)
+        acq = Acquisition(sc, plan, drv, tmp_path, log=lambda s: None, progress=False, guard=guard)
+        if policy == "abort":
+            with pytest.raises(RunError, match="on_stop"):
+                acq.run()
+        else:
+            summary = acq.run()
+    finally:
+        drv.close()
+    recs = read_journal(tmp_path / "journal.jsonl")
+    stops = [r for r in recs if r["type"] == "monitor_stop"]
+    assert len(stops) == 1
+    stop = stops[0]
+    assert stop["distance_m"] < sc.monitor.safety_distance_m and 1 <= stop["link"] <= 8
+    assert stop["clearance_at_rest_m"] is not None
+    assert list((tmp_path / "monitor").glob("stop001*.ply")) and list((tmp_path / "monitor").glob("stop001*.png"))
+    order = [int(i) for i in plan.order]
+    exposed = [r["waypoint"] for r in recs if r["type"] == "exposure" and r["use"]]
+    assert len(exposed) == len(set(exposed))  # nothing recorded twice
+    if policy == "abort":
+        assert recs[-1]["type"] == "aborted" and stop["waypoint"] not in exposed
+    else:
+        kinds = [r["type"] for r in recs]
+        assert kinds.index("monitor_clear") > kinds.index("monitor_stop")
+        assert sorted(exposed) == sorted(order) and summary.complete  # resumed at the same way-point
