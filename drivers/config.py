@@ -243,8 +243,13 @@ class CamerasConfig:
         "camera positions in the lab frame, one row per camera", -20.0, 20.0, length=3)
     look_at_m: tuple[tuple[float, ...], ...] = _f(((0.0, -0.45, 0.0), (0.0, -0.45, 0.0)), "m",
         "point each camera looks at (lab frame), one row per camera", -20.0, 20.0, length=3)
-    width_px: int = _f(212, "px", "depth image width (a D435 mode: 1280, 848, 640, 480, 424, 212 ...)", 16, 1280)
-    height_px: int = _f(120, "px", "depth image height (D435: 720, 480, 360, 270, 240, 120 ...)", 16, 720)
+    width_px: int = _f(212, "px", "depth image width the monitor gets (the D435 mode's width / decimation)",
+                       16, 1280)
+    height_px: int = _f(120, "px", "depth image height the monitor gets (the D435 mode's height / decimation)",
+                        16, 720)
+    decimation: int = _f(2, "", "realsense: the SDK's decimation filter magnitude; the device streams "
+                         "width x decimation by height x decimation (default: the D435's 424 x 240 mode, "
+                         "decimated to 212 x 120)", 1, 8)
     hfov_deg: float = _f(87.0, "deg", "horizontal field of view (D435 depth: 87 deg)", 10.0, 170.0)
     vfov_deg: float = _f(58.0, "deg", "vertical field of view (D435 depth: 58 deg)", 10.0, 170.0)
     fps: float = _f(30.0, "1/s", "frame rate the monitor works at (the D435 delivers up to 90)", 1.0, 300.0)

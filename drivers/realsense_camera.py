@@ -96,7 +96,12 @@ class RealSenseCamera(DepthCamera):
                 f"(set cameras.serials)")
         self.serial = str(serial)
 
-        w, h, fps = int(cfg.width_px), int(cfg.height_px), int(round(cfg.fps))
+        dec = int(getattr(cfg, "decimation", 1))
+        w, h, fps = int(cfg.width_px) * dec, int(cfg.height_px) * dec, int(round(cfg.fps))
+        self._decimate = None
+        if dec > 1:  # stream the native mode, hand the monitor the decimated image
+            self._decimate = rs.decimation_filter()
+            self._decimate.set_option(rs.option.filter_magnitude, dec)
         self._pipeline = rs.pipeline(ctx)
         config = rs.config()
         config.enable_device(self.serial)
@@ -109,8 +114,10 @@ class RealSenseCamera(DepthCamera):
                 f"(cameras.width_px, height_px, fps): {exc}") from exc
         self.depth_scale_m = float(profile.get_device().first_depth_sensor().get_depth_scale())
         intr = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
-        self._intrinsics = Intrinsics(int(intr.width), int(intr.height), float(intr.fx), float(intr.fy),
-                                      float(intr.ppx), float(intr.ppy))
+        # decimation by d scales the pinhole model by 1/d (the filter's own output profile
+        # carries the same numbers once the first frame is through)
+        self._intrinsics = Intrinsics(int(intr.width) // dec, int(intr.height) // dec, float(intr.fx) / dec,
+                                      float(intr.fy) / dec, float(intr.ppx) / dec, float(intr.ppy) / dec)
         #: The librealsense timestamp domain of the frames ("global_time", "hardware_clock",
         #: "system_time"); known after the first frame.
         self.timestamp_domain: Optional[str] = None
@@ -138,6 +145,8 @@ class RealSenseCamera(DepthCamera):
         if not frames:
             frames = self._pipeline.wait_for_frames(FRAME_TIMEOUT_MS)
         f = frames.get_depth_frame()
+        if self._decimate is not None:
+            f = self._decimate.process(f).as_depth_frame()
         raw = np.asanyarray(f.get_data())
         z = raw.astype(np.float32) * np.float32(self.depth_scale_m)
         z[(z < self.cfg.min_range_m) | (z > self.cfg.max_range_m)] = 0.0
