@@ -178,6 +178,7 @@ class FaultConfig:
                                        -20.0, 20.0, length=3)
     velocity_m_s: tuple[float, ...] = _f((0.0, 0.0, 0.0), "m/s", "obstacle velocity after it appears (lab frame)",
                                          -10.0, 10.0, length=3)
+    move_s: float = _f(0.0, "s", "how long the obstacle moves, then it stays (0: as long as it exists)", 0.0, 1e5)
 
 
 @dataclass(frozen=True)

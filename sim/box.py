@@ -235,7 +235,8 @@ class ControllerBox:
     # ------------------------------------------------------------------ lab events
     def _schedule_obstacle(self, f: "_Fault") -> None:
         """Turn an obstacle fault with a known trigger cycle into lab events: it appears,
-        moves every 10 cycles with its velocity, and leaves after its duration (0: stays)."""
+        moves every 10 cycles with its velocity for ``move_s`` (then stays where it got to),
+        and leaves after its duration (0: stays)."""
         if f.spec.kind != "obstacle" or f.cycle < 0 or f.done:
             return
         f.done = True
@@ -248,7 +249,9 @@ class ControllerBox:
         span = int(round(sp.duration_s / DT)) if sp.duration_s > 0 else 0
         if any(sp.velocity_m_s):
             moving = span if span > 0 else int(round(10.0 / DT))  # a moving obstacle without end: 10 s
-            for k in range(10, moving, 10):
+            if sp.move_s > 0:
+                moving = min(moving, int(round(sp.move_s / DT)))
+            for k in list(range(10, moving, 10)) + [moving]:
                 pos = tuple(np.add(sp.position_m, np.multiply(sp.velocity_m_s, k * DT)))
                 self._add_event(f.cycle + k, "move", (name, pos))
         if span > 0:

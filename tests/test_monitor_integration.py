@@ -47,21 +47,25 @@ def test_object_moved_into_the_path_stops_the_arm_before_contact(shape, size):
     sc, drv, guard = rig()
     try:
         traj = swing(drv)
-        # where link 5 (the forearm) will be at 70 % of the motion; the object slides in there
-        target = drv.lab.link_frames(traj.positions[int(0.7 * traj.n_cycles)])[5][:3, 3]
-        start = target + np.array([0.0, 0.0, 0.25]) if shape == "box" else target + np.array([0.0, -0.25, 0.0])
-        vel = (target - start) / 0.5  # arrives in 0.5 s
-        drv.box.inject(FaultConfig(kind="obstacle", shape=shape, size_m=size, motion=0, after_s=0.2,
-                                   position_m=tuple(start), velocity_m_s=tuple(vel), duration_s=0.5))
+        # where the flange will be at 70 % of the motion; the object slides in there
+        target = drv.lab.link_frames(traj.positions[int(0.7 * traj.n_cycles)])[8][:3, 3]
+        # it slides in from the side over 0.1 s (a hand moving at 1.5 m/s), then stays in the path
+        side = np.array([0.0, 0.0, 0.15]) if shape == "box" else np.array([0.0, -0.15, 0.0])
+        start = target + side
+        vel = -side / 0.1
+        drv.box.inject(FaultConfig(kind="obstacle", shape=shape, size_m=size, motion=0, after_s=0.05,
+                                   position_m=tuple(start), velocity_m_s=tuple(vel), move_s=0.1, duration_s=0.0))
         res = drv.execute(traj, guard.condition(traj))
         assert not res.completed, "the monitor did not stop the arm"
         st = drv.read_state()
         assert np.allclose(st.dq, 0.0)
         name = [n for n in drv.lab.obstacles if n.startswith("intruder")][0]
-        rest = clearance(drv, name)
         dec = guard.last_decision
         assert dec.stop and dec.distance_m < sc.monitor.safety_distance_m
-        # at rest, clear of the object by at least the margin the planner keeps (link padding)
+        # at rest (the object has stopped too): no contact, and clear of it by at least the
+        # margin the planner keeps to obstacles (measured: 3.4 cm for the box, 4.7 cm for the rod)
+        drv.wait(0.5)
+        rest = clearance(drv, name)
         assert rest >= sc.planning.link_padding_m, f"clearance at rest {rest:.3f} m"
         assert not drv.lab.arm_contacts(st.q)
     finally:
