@@ -185,7 +185,7 @@ def measured_stop_latency(runs: int = 5) -> list[float]:
             q1[0] += 0.9
             traj = time_segment(home, q1, limits_for(sc.robot.model), sc.speed_factor).sample()
             frac = 0.55 + 0.05 * k
-            where = drv.lab.link_frames(traj.positions[int(frac * traj.n_cycles)])[5][:3, 3]
+            where = drv.lab.link_frames(traj.positions[int(frac * traj.n_cycles)])[8][:3, 3]
             appear = 0.15 + 0.02 * k  # s into the motion
             drv.box.inject(FaultConfig(kind="obstacle", shape="box", size_m=(0.08, 0.08, 0.08), motion=0,
                                        after_s=appear, position_m=tuple(where), duration_s=0.0))

@@ -75,7 +75,7 @@ def _tour_cost(seq: np.ndarray, dist: np.ndarray, start_cost: np.ndarray) -> flo
 
 
 def optimised_order(indices: Sequence[int], candidates: Sequence[np.ndarray], start_q: np.ndarray,
-                    limits: JointLimits, max_passes: int = 20) -> list[int]:
+                    limits: JointLimits, max_passes: int = 200) -> list[int]:
     """A visiting order of ``indices`` with a short estimated motion time (see module doc).
 
     Deterministic: ties break towards the lower index.

@@ -65,29 +65,15 @@ def _worker_objects(scenario: Scenario):
     return _WORKER["kin"], _WORKER["scene"]
 
 
-def _reference_seeds(scenario: Scenario) -> list[np.ndarray]:
-    """Fixed seeds spread over the workspace, inside the limits."""
-    home = home_rad(scenario)
-    lim = limits_for(scenario.robot.model)
-    seeds = [home]
-    for j1 in (-1.2, 0.0, 1.2):
-        for j7 in (-1.5, 1.5):
-            q = home.copy()
-            q[0] += j1
-            q[6] = j7
-            seeds.append(np.clip(q, lim.q_min + 0.05, lim.q_max - 0.05))
-    return seeds
-
-
 def _ik_chunk(args) -> list[np.ndarray]:
     scenario, directions = args
     kin, scene = _worker_objects(scenario)
     pc = scenario.planning
-    refs = _reference_seeds(scenario)
+    refs = list(kin.reference_seeds(4))  # IK solutions at the isocentre in four arm branches
     out: list[np.ndarray] = []
     prev: list[np.ndarray] = []
     for d in directions:
-        seeds = prev[:3] + refs if prev else refs
+        seeds = prev[:2] + refs if prev else refs
         cands = kin.candidates(np.asarray(d), pc.ik_rolls, pc.ik_candidates, seeds, is_valid=scene.is_valid)
         arr = np.array(cands).reshape(-1, 7)
         out.append(arr)
