@@ -51,6 +51,7 @@ import open3d as o3d  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from drivers.config import Scenario  # noqa: E402
+from drivers.sim_depth_camera import render_true_depth  # noqa: E402
 from drivers.depth_camera import DepthFrame, Intrinsics, camera_pose_look_at  # noqa: E402
 from drivers.robot_model import capsule_frame, home_rad, limits_for  # noqa: E402
 from hil.timing import time_segment  # noqa: E402
@@ -58,26 +59,12 @@ from safety.monitor import STAGES, CollisionMonitor  # noqa: E402
 from safety.self_filter import HOLDER_LINK  # noqa: E402
 from sim.lab import Lab  # noqa: E402
 
-SAMPLE_OFFSET_PX = (-0.5, 0.5)  # where ER_TINY_RENDERER samples a pixel, px (see tests/test_monitor.py)
 NEAR_M, FAR_M = 0.01, 8.0
 
 
 def render_depth(lab: Lab, pose: np.ndarray, k: Intrinsics) -> np.ndarray:
     """(H, W) true z depth, m, of the lab seen from ``pose`` (OpenCV axes); 0 = nothing."""
-    view = np.diag([1.0, -1.0, -1.0, 1.0]) @ np.linalg.inv(pose)
-    w, h = k.width, k.height
-    cx, cy = k.cx + SAMPLE_OFFSET_PX[0], k.cy + SAMPLE_OFFSET_PX[1]
-    p = np.zeros((4, 4))
-    p[0, 0], p[0, 2] = 2 * k.fx / w, 1 - (2 * cx + 1) / w
-    p[1, 1], p[1, 2] = 2 * k.fy / h, (2 * cy + 1) / h - 1
-    p[2, 2], p[2, 3], p[3, 2] = -(FAR_M + NEAR_M) / (FAR_M - NEAR_M), -2 * FAR_M * NEAR_M / (FAR_M - NEAR_M), -1.0
-    c = lab.client
-    img = c.getCameraImage(w, h, viewMatrix=view.T.reshape(-1).tolist(), projectionMatrix=p.T.reshape(-1).tolist(),
-                           renderer=c.ER_TINY_RENDERER, flags=c.ER_NO_SEGMENTATION_MASK)
-    d = np.asarray(img[3], dtype=np.float64).reshape(h, w)
-    z = FAR_M * NEAR_M / (FAR_M - (FAR_M - NEAR_M) * d)
-    z[d >= 1.0 - 1e-7] = 0.0
-    return z
+    return render_true_depth(lab.client, pose, k, FAR_M, NEAR_M)
 
 
 def draw_capsule_arm(lab: Lab, monitor: CollisionMonitor, q: np.ndarray) -> None:

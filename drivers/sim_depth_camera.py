@@ -102,6 +102,22 @@ def depth_buffer_to_z(buffer: np.ndarray, near_m: float, far_m: float) -> np.nda
     return far_m * near_m / (far_m - (far_m - near_m) * d)
 
 
+def render_true_depth(client, pose: np.ndarray, intrinsics: Intrinsics, far_m: float = 8.0,
+                      near_m: float = NEAR_PLANE_M) -> np.ndarray:
+    """(H, W) float64 true z depth (m) of what pybullet ``client`` holds, seen by a pinhole
+    camera at ``pose`` (lab-from-camera, OpenCV axes) with ``intrinsics``; 0 where nothing is
+    drawn. TinyRenderer's half-pixel sampling offset is compensated."""
+    k = intrinsics
+    view = opengl_view(pose).T.reshape(-1).tolist()
+    proj = opengl_projection(k, near_m, far_m, TINY_RENDERER_SAMPLE_OFFSET_PX).T.reshape(-1).tolist()
+    img = client.getCameraImage(k.width, k.height, viewMatrix=view, projectionMatrix=proj, shadow=0,
+                                renderer=pybullet.ER_TINY_RENDERER, flags=pybullet.ER_NO_SEGMENTATION_MASK)
+    buf = np.reshape(np.asarray(img[3], dtype=np.float64), (k.height, k.width))
+    z = depth_buffer_to_z(buf, near_m, far_m)
+    z[buf >= 1.0 - 1e-7] = 0.0
+    return z
+
+
 class SimDepthCamera(DepthCamera):
     """A D435-like depth camera rendered from ``lab`` (see the module docstring).
 

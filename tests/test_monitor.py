@@ -36,6 +36,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from drivers.config import HolderConfig, SampleConfig, Scenario
+from drivers.sim_depth_camera import render_true_depth
 from drivers.depth_camera import DepthFrame, Intrinsics, camera_pose_look_at
 from drivers.lab_geometry import static_boxes
 from drivers.robot_model import capsule_frame, home_rad, limits_for
@@ -52,7 +53,6 @@ VALIDATED_SCALE = 1.1
 #: Where ER_TINY_RENDERER samples pixel (u, v) relative to its OpenCV centre, px (measured
 #: on the silhouette of a face-on box: with this shift the rendered silhouette matches the
 #: pinhole projection pixel for pixel, without it 81 of 1600 border pixels differ).
-SAMPLE_OFFSET_PX = (-0.5, 0.5)
 NEAR_M, FAR_M = 0.01, 8.0
 
 
@@ -67,22 +67,8 @@ def make_scenario(**monitor) -> Scenario:
 # rendering depth frames from the pybullet lab
 
 def render_depth(lab: Lab, pose: np.ndarray, k: Intrinsics) -> np.ndarray:
-    """(H, W) float64 true z depth (m) of the lab seen by a pinhole camera at ``pose``
-    (lab-from-camera, OpenCV axes); 0 where nothing is drawn."""
-    view = np.diag([1.0, -1.0, -1.0, 1.0]) @ np.linalg.inv(pose)
-    w, h = k.width, k.height
-    cx, cy = k.cx + SAMPLE_OFFSET_PX[0], k.cy + SAMPLE_OFFSET_PX[1]
-    p = np.zeros((4, 4))
-    p[0, 0], p[0, 2] = 2 * k.fx / w, 1 - (2 * cx + 1) / w
-    p[1, 1], p[1, 2] = 2 * k.fy / h, (2 * cy + 1) / h - 1
-    p[2, 2], p[2, 3], p[3, 2] = -(FAR_M + NEAR_M) / (FAR_M - NEAR_M), -2 * FAR_M * NEAR_M / (FAR_M - NEAR_M), -1.0
-    c = lab.client
-    img = c.getCameraImage(w, h, viewMatrix=view.T.reshape(-1).tolist(), projectionMatrix=p.T.reshape(-1).tolist(),
-                           renderer=c.ER_TINY_RENDERER, flags=c.ER_NO_SEGMENTATION_MASK)
-    d = np.asarray(img[3], dtype=np.float64).reshape(h, w)
-    z = FAR_M * NEAR_M / (FAR_M - (FAR_M - NEAR_M) * d)  # OpenGL depth buffer -> metric z
-    z[d >= 1.0 - 1e-7] = 0.0
-    return z
+    """(H, W) true z depth, m, of the lab seen from ``pose`` (OpenCV axes); 0 = nothing."""
+    return render_true_depth(lab.client, pose, k, FAR_M, NEAR_M)
 
 
 class Scene:
