@@ -124,19 +124,23 @@ class DepthCamera(ABC):
 
     Attributes:
         name: a short unique name ("camera0", ...), copied into every frame.
+
+    Backends set ``_intrinsics`` and ``_pose`` in their constructor.
     """
 
     name: str
+    _intrinsics: Intrinsics
+    _pose: np.ndarray
 
     @property
-    @abstractmethod
     def intrinsics(self) -> Intrinsics:
         """The pinhole intrinsics of the frames this camera delivers."""
+        return self._intrinsics
 
     @property
-    @abstractmethod
     def pose(self) -> np.ndarray:
         """(4, 4) lab-from-camera transform, OpenCV camera axes, m (a copy)."""
+        return self._pose.copy()
 
     @abstractmethod
     def read(self) -> DepthFrame:

@@ -124,14 +124,6 @@ class RealSenseCamera(DepthCamera):
         self._last: Optional[DepthFrame] = None
         self._closed = False
 
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return self._intrinsics
-
-    @property
-    def pose(self) -> np.ndarray:
-        return self._pose.copy()
-
     def read(self) -> DepthFrame:
         """The newest depth frame: the latest one the device delivered since the last call,
         or, if there is none yet, the next one (waiting at most ``FRAME_TIMEOUT_MS``).

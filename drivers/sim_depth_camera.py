@@ -162,14 +162,6 @@ class SimDepthCamera(DepthCamera):
         self.render_times_s: list[float] = []
 
     # ------------------------------------------------------------------ DepthCamera
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return self._intrinsics
-
-    @property
-    def pose(self) -> np.ndarray:
-        return self._pose.copy()
-
     def read(self) -> DepthFrame:
         """The newest frame: a new one is rendered when the arm clock has reached the next
         frame time (a multiple of 1 / fps) since the last; otherwise, and while frozen, the

@@ -12,7 +12,7 @@ import numpy as np
 from drivers.config import Scenario
 from drivers.detector import Detector, Exposure
 from sim import phantom
-from sim.xray import (ConeBeamGeometry, beer_lambert, box_path_length, cylinder_path_length,
+from sim.xray import (ConeBeamGeometry, beer_lambert, box_path_length, cylinder_path_length, pixel_window,
                       sphere_path_length)
 
 
@@ -33,23 +33,6 @@ def gain_map(rows: int, cols: int, seed: int, amplitude: float = 0.02, terms: in
     return 1.0 + (amplitude * f / peak if peak > 0 else f)
 
 
-def _window(geometry: ConeBeamGeometry, points: np.ndarray):
-    """(row slice, col slice) of the pixels that can see a convex body inside the convex hull
-    of ``points`` (lab), padded by one pixel; None if off the detector; full if any point
-    is not in front of the source."""
-    h = np.hstack([points, np.ones((len(points), 1))]) @ geometry.projection_matrix().T
-    if np.any(h[:, 2] <= 0.0):
-        return slice(0, geometry.rows), slice(0, geometry.cols)
-    cr = h[:, :2] / h[:, 2:3]
-    c0 = max(int(np.floor(cr[:, 0].min())) - 1, 0)
-    c1 = min(int(np.ceil(cr[:, 0].max())) + 2, geometry.cols)
-    r0 = max(int(np.floor(cr[:, 1].min())) - 1, 0)
-    r1 = min(int(np.ceil(cr[:, 1].max())) + 2, geometry.rows)
-    if c0 >= c1 or r0 >= r1:
-        return None
-    return slice(r0, r1), slice(c0, c1)
-
-
 def _crop(geometry: ConeBeamGeometry, rs: slice, cs: slice) -> ConeBeamGeometry:
     first = geometry.first_pixel_m + cs.start * geometry.u_m + rs.start * geometry.v_m
     cols, rows = cs.stop - cs.start, rs.stop - rs.start
@@ -64,7 +47,7 @@ def solid_path_length(geometry: ConeBeamGeometry, solid: phantom.Solid) -> np.nd
     if solid.kind == "sphere":
         return sphere_path_length(geometry, np.asarray(q["centre"])[None, :], float(q["radius"]))
     out = np.zeros((geometry.rows, geometry.cols))
-    win = _window(geometry, solid.bounding_points())
+    win = pixel_window(geometry, solid.bounding_points())
     if win is None:
         return out
     rs, cs = win

@@ -166,16 +166,15 @@ def _clip_interval(t0: np.ndarray, t1: np.ndarray, length: np.ndarray) -> np.nda
     return np.where(np.isfinite(out) & (out > 0.0), out, 0.0)
 
 
-def _sphere_window(geometry: ConeBeamGeometry, centre: np.ndarray, radius: float):
-    """Row and column slices of the pixels that can see a sphere: the bounding box of the
-    projected corners of its bounding cube (the shadow of a convex body lies in the convex
-    hull of the corners' shadows), padded by one pixel. None if it may not be in front of
-    the source (then the whole detector is used) or misses the detector."""
-    corners = centre + radius * np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1)
-                                          for k in (-1, 1)], dtype=float)
-    h = np.hstack([corners, np.ones((8, 1))]) @ geometry.projection_matrix().T
+def pixel_window(geometry: ConeBeamGeometry, points: np.ndarray):
+    """(row slice, col slice) of the pixels that can see a convex body lying inside the convex
+    hull of ``points`` (lab, m): the bounding box of their projections (the shadow of a convex
+    body lies in the hull of its hull's shadow), padded by one pixel. The whole detector if
+    any point is not in front of the source; None if the body misses the detector."""
+    points = np.asarray(points, dtype=float)
+    h = np.hstack([points, np.ones((len(points), 1))]) @ geometry.projection_matrix().T
     if np.any(h[:, 2] <= 0.0):
-        return slice(None), slice(None)  # cube reaches behind the source: no prefilter
+        return slice(0, geometry.rows), slice(0, geometry.cols)
     cr = h[:, :2] / h[:, 2:3]
     c0 = max(int(np.floor(cr[:, 0].min())) - 1, 0)
     c1 = min(int(np.ceil(cr[:, 0].max())) + 2, geometry.cols)
@@ -184,6 +183,9 @@ def _sphere_window(geometry: ConeBeamGeometry, centre: np.ndarray, radius: float
     if c0 >= c1 or r0 >= r1:
         return None
     return slice(r0, r1), slice(c0, c1)
+
+
+_CUBE = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=float)
 
 
 def sphere_path_length(geometry: ConeBeamGeometry, centres, radius: float) -> np.ndarray:
@@ -199,7 +201,7 @@ def sphere_path_length(geometry: ConeBeamGeometry, centres, radius: float) -> np
     out = np.zeros((geometry.rows, geometry.cols))
     r2 = float(radius) ** 2
     for centre in c:
-        win = _sphere_window(geometry, centre, float(radius))
+        win = pixel_window(geometry, centre + float(radius) * _CUBE)
         if win is None:
             continue
         rs, cs = win
