@@ -117,6 +117,20 @@ class SimConfig:
     gui: bool = _f(False, "", "open the pybullet GUI instead of DIRECT")
     realtime: bool = _f(False, "", "pace the simulated clock to wall time (to watch the GUI); default: as fast as "
                         "the CPU allows")
+    # the simulated arm's inaccuracy: where the sample truly is differs from what the joint
+    # sensors report (they report the nominal kinematics of the commanded joints)
+    joint_offset_std_rad: float = _f(7e-4, "rad", "std of the seeded constant joint angle offsets (encoder zero "
+                                     "errors) of the simulated arm", 0.0, 0.05)
+    link_length_std_m: float = _f(2e-4, "m", "std of the seeded errors of each joint origin's translation "
+                                  "(link lengths) of the simulated arm", 0.0, 0.01)
+    joint_compliance_rad_per_nm: tuple[float, ...] = _f(
+        (2e-5, 3e-5, 2e-5, 3e-5, 1e-4, 1e-4, 1e-4), "rad/Nm",
+        "joint compliance J1..J7 of the simulated arm: each joint sags by this times its gravity torque "
+        "(a deflection that depends on the pose)", 0.0, 0.01, length=7)
+    mount_rotation_std_rad: float = _f(4e-3, "rad", "std of the seeded rotation error of the holder's seat in "
+                                       "the gripper (about a random axis through the flange)", 0.0, 0.1)
+    mount_translation_std_m: float = _f(3e-4, "m", "std (per axis) of the seeded translation error of the "
+                                        "holder's seat in the gripper", 0.0, 0.01)
 
 
 @dataclass(frozen=True)
@@ -293,6 +307,44 @@ class MonitorConfig:
 
 
 @dataclass(frozen=True)
+class DetectorConfig:
+    backend: str = _f("sim", "", "X-ray detector: sim (simulated flat panel at the true holder pose) or none "
+                      "(no images)", choices=("sim", "none"))
+    binning: int = _f(4, "", "n x n binning of the panel (4: 2880 -> 720 px)", 1, 16)
+    photons: float = _f(20000.0, "counts", "sim: expected unattenuated counts per binned pixel (Poisson noise)",
+                        1.0, 1e7)
+    gain_amplitude: float = _f(0.02, "", "sim: flat-field gain map range 1 +- this (smooth, seeded)", 0.0, 0.5)
+    noise: bool = _f(True, "", "sim: Poisson noise on (false: expected counts, rounded)")
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    enabled: bool = _f(True, "", "calibrate every exposure from the helix (needs a detector)")
+    workers: int = _f(2, "", "calibration worker processes beside the arm (0: calibrate in the main process)",
+                      0, 64)
+    min_contrast: float = _f(0.15, "", "smallest top-hat attenuation ln(I0/I) of a circle candidate (an "
+                             "aluminium sphere gives about 0.5)", 0.0, 10.0, lo_open=True)
+    search_margin_px: float = _f(25.0, "px", "segmentation window: the reported helix's bounding box padded "
+                                 "by this, binned px", 0.0, 10000.0)
+    max_candidates: int = _f(400, "", "most circle candidates kept per image (the strongest)", 1, 100000)
+    reject_false_positives: bool = _f(True, "", "drop candidates farther than match_threshold_px from every "
+                                      "sphere projected with the reported pose (the paper's rule)")
+    match_threshold_px: float = _f(10.0, "px", "false-positive gate around each projected sphere, binned px",
+                                   0.0, 1000.0, lo_open=True)
+    gates_px: tuple[float, ...] = _f((4.0, 2.0, 1.0), "px", "shrinking re-matching gates after each refit, "
+                                     "binned px", 0.0, 1000.0, lo_open=True)
+    robust_scale_px: float = _f(0.5, "px", "soft-L1 loss scale of the pose fit, binned px", 0.0, 100.0,
+                                lo_open=True)
+    min_spheres: int = _f(12, "", "fewest matched spheres for a successful calibration", 4, 1000)
+    max_rms_px: float = _f(0.5, "px", "largest RMS residual of a successful calibration, binned px", 0.0, 100.0,
+                           lo_open=True)
+    max_correction_m: float = _f(0.01, "m", "largest plausible translation correction of the reported pose",
+                                 0.0, 1.0, lo_open=True)
+    max_correction_rad: float = _f(0.05, "rad", "largest plausible rotation correction of the reported pose",
+                                   0.0, 3.2, lo_open=True)
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = _f("default", "", "scenario name")
     seed: int = _f(0, "", "seed of every random process of the run", 0, 2**63 - 1)
@@ -313,6 +365,8 @@ class Scenario:
     run: RunConfig = field(default_factory=RunConfig)
     cameras: CamerasConfig = field(default_factory=CamerasConfig)
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
 
 # ---------------------------------------------------------------------------------------

@@ -91,3 +91,30 @@ def make_cameras(scenario: Scenario, arm=None) -> list[DepthCamera]:
         return cams
     raise ConfigurationError(f"cameras.backend = {cfg.backend!r}: unknown depth camera backend, allowed: "
                              f"sim, realsense, none")
+
+
+# ---------------------------------------------------------------------------------------
+# the X-ray detector
+
+def make_detector(scenario: Scenario, arm=None):
+    """The X-ray detector of ``scenario.detector`` or None ("none").
+
+    "sim": ``sim.sim_detector.SimDetector`` imaging the holder at the sim arm's TRUE pose
+    (``arm.true_cylinder_pose``), so ``arm`` must be the ``SimArmDriver``.
+
+    Raises:
+        ConfigurationError: unknown backend, or "sim" without a sim arm.
+    """
+    cfg = scenario.detector
+    if cfg.backend == "none":
+        return None
+    if cfg.backend == "sim":
+        truth = getattr(arm, "true_cylinder_pose", None)
+        if not callable(truth):
+            raise ConfigurationError(
+                f"detector.backend = 'sim' images the sim arm's holder: it needs driver.arm = 'sim' (got "
+                f"{type(arm).__name__}); with a real arm use a real detector backend or 'none'")
+        from sim.sim_detector import SimDetector
+        return SimDetector(scenario, truth, binning=cfg.binning, photons=cfg.photons,
+                           gain_amplitude=cfg.gain_amplitude, noise=cfg.noise)
+    raise ConfigurationError(f"detector.backend = {cfg.backend!r}: unknown detector backend, allowed: sim, none")

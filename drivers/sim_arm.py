@@ -33,6 +33,13 @@ class SimArmDriver(ArmDriver):
         self.realtime = scenario.sim.realtime
         self._live: Optional[ArmState] = None  # the cycle a stop condition is looking at
         self._wall0, self._sim0 = time.monotonic(), self.box.time_s
+        from sim.arm_accuracy import ArmErrorModel
+        self.errors = ArmErrorModel.from_scenario(scenario)
+
+    def true_cylinder_pose(self) -> "np.ndarray":
+        """SIMULATION ONLY: the 4x4 lab-from-cylinder pose where the holder truly is now (the
+        arm's true kinematics, ``sim.arm_accuracy``) while the sensors report ``box.q``."""
+        return self.errors.true_cylinder_pose(self.box.q)
 
     def _pace(self) -> None:
         """With sim.realtime, sleep until wall time has caught up with the simulated clock."""

@@ -13,6 +13,11 @@ Journal records (``journal.jsonl`` in the run directory, one JSON object per lin
   (bool), ``use`` (false for homing exposures), ``time_s`` (box time), ``q_cmd`` (planned
   joint configuration, rad), ``q_meas`` (measured, rad), ``sensor_pose`` (4x4 lab-frame pose
   of the sample centre from the measured joints), ``direction`` (view direction, sample frame).
+  With a detector also ``exposure`` (0-based image number), ``image`` (TIFF name relative to
+  the run directory), ``reported_pose`` (4x4 lab-from-cylinder told to the detector) and, from
+  a simulator only, ``sim_true_pose`` (where the holder truly was).
+- ``calibration``: ``exposure``, ``ok``, ``reason``, ``pose`` (calibrated 4x4 lab-from-cylinder),
+  ``rms_px``, ``detected``, ``rejected``, ``matched``, ``times_ms`` (``hil.calibration``).
 - ``reflex``: ``waypoint`` being approached, ``errors`` (flag names), ``time_s``, ``detail``.
 - ``recovery``: ``q_after`` (rad), ``time_s``.
 - ``failed``: ``waypoint`` not imaged because of a reflex (or no path back into the plan).
@@ -130,7 +135,7 @@ class Acquisition:
     """
 
     def __init__(self, scenario: Scenario, plan: Plan, arm: ArmDriver, run_dir: Path, scene=None,
-                 log: Log = print, progress: bool = True, guard=None):
+                 log: Log = print, progress: bool = True, guard=None, detector=None, pool=None):
         from hil.ik import ArmKinematics
         from hil.scene import PlanningScene
 
@@ -143,6 +148,9 @@ class Acquisition:
         self._live_seed = scenario.seed * 7919 + 17
         self.guard = guard  # a hil.guard.MonitorGuard, or None: no collision monitor
         self.stops = 0
+        self.detector = detector  # a drivers.detector.Detector, or None: no images
+        self.pool = pool  # a hil.projections.CalibrationPool, or None: no calibration
+        self._next_exposure = 0
 
     # -------------------------------------------------------------- motions
     def _move(self, path: np.ndarray) -> None:
@@ -233,12 +241,38 @@ class Acquisition:
         return None if sp is None else sp.waypoints
 
     def _expose(self, journal: Journal, waypoint: int, homing: bool) -> None:
-        self.arm.wait(self.scenario.run.exposure_s)
+        exposure_s = self.scenario.run.exposure_s
+        self.arm.wait(exposure_s)
         st = self.arm.read_state()
         q_cmd = self.home if homing else self.plan.q[waypoint]
-        journal.write("exposure", waypoint=waypoint, homing=homing, use=not homing, time_s=st.time_s,
+        fields = dict(waypoint=waypoint, homing=homing, use=not homing, time_s=st.time_s,
                       q_cmd=q_cmd, q_meas=st.q, sensor_pose=self.kin.sample_pose(st.q),
                       direction=(self.plan.directions[waypoint] if waypoint >= 0 else [np.nan] * 3))
+        name = None
+        if self.detector is not None:
+            from hil.projections import write_projection
+
+            index = self._next_exposure
+            reported = self.kin.cylinder_pose(st.q)
+            exp = self.detector.expose(st.time_s, reported, exposure_s, index=index)
+            name = write_projection(self.run_dir, index, exp.image, dict(
+                exposure=index, waypoint=waypoint, homing=homing, time_s=exp.time_s, binning=exp.binning,
+                exposure_s=exp.exposure_s, reported_pose=reported))
+            self._next_exposure = index + 1
+            fields.update(exposure=index, image=name, reported_pose=reported)
+            if "true_pose" in exp.metadata:  # simulation only: the truth, to judge the calibration
+                fields["sim_true_pose"] = exp.metadata["true_pose"]
+        journal.write("exposure", **fields)
+        if self.pool is not None and name is not None:
+            self.pool.submit(fields["exposure"], name, fields["reported_pose"])
+            self._journal_calibrations(journal)
+
+    def _journal_calibrations(self, journal: Journal, wait: bool = False) -> int:
+        """Journal the calibrations the pool has finished; returns how many."""
+        done = self.pool.finished(wait=wait)
+        for index, res in done:
+            journal.write("calibration", exposure=index, **res)
+        return len(done)
 
     def _recover(self, journal: Journal, waypoint: int, exc: MotionAborted) -> None:
         journal.write("reflex", waypoint=waypoint, errors=list(exc.errors.names), time_s=exc.time_s,
@@ -275,9 +309,16 @@ class Acquisition:
         order = [int(i) for i in plan.order]
         reflexes = sum(1 for r in records if r["type"] == "reflex")
         todo = [k for k, i in enumerate(order) if i not in done]
+        exposures = [r for r in records if r["type"] == "exposure" and "exposure" in r]
+        self._next_exposure = 1 + max((int(r["exposure"]) for r in exposures), default=-1)
         with Journal(journal_path) as journal:
             journal.write("start", scenario=self.scenario.name, env_id=plan.env_id, request_id=plan.request_id,
                           resumed=resume, remaining=len(todo), time_s=self.arm.read_state().time_s)
+            if self.pool is not None:  # exposures a killed run did not calibrate
+                calibrated = {int(r["exposure"]) for r in records if r["type"] == "calibration"}
+                for r in exposures:
+                    if int(r["exposure"]) not in calibrated and (self.run_dir / r["image"]).exists():
+                        self.pool.submit(int(r["exposure"]), r["image"], np.asarray(r["reported_pose"]))
             on_plan = False  # is the arm where the plan's next piece starts?
             prev_k = None
             with Progress("run", len(todo), self.progress) as bar:
@@ -309,6 +350,11 @@ class Acquisition:
                     self._expose(journal, wp, homing=False)
                     on_plan, prev_k = True, k
                     bar.update()
+            if self.pool is not None and self.pool.pending:
+                with Progress("calibrate", self.pool.pending, self.progress) as bar:
+                    while self.pool.pending:
+                        bar.update(self._journal_calibrations(journal, wait=True))
+                    self._journal_calibrations(journal)
             records = read_journal(journal_path)
             done = recorded_waypoints(records)
             executed = sum(1 for r in records if r["type"] == "exposure" and r.get("use"))

@@ -117,6 +117,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from drivers.factory import make_arm
     from hil.acquisition import Acquisition, RunError, new_run_dir, write_scenario
+    from hil.projections import imaging
     from hil.plan_store import plan_path
     from hil.planner import plan_acquisition
     from hil.results import write_run_report
@@ -150,7 +151,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     with make_arm(scenario) as arm:
         guard = _make_guard(scenario, arm)
         try:
-            summary = Acquisition(scenario, plan, arm, run_dir, guard=guard).run(resume=bool(args.resume))
+            with imaging(scenario, arm, run_dir) as (detector, pool):
+                summary = Acquisition(scenario, plan, arm, run_dir, guard=guard, detector=detector,
+                                      pool=pool).run(resume=bool(args.resume))
         except RunError as exc:
             if exc.exit_code == 2:
                 raise UsageError(str(exc)) from None

@@ -25,7 +25,7 @@ import pinocchio as pin
 from scipy.linalg.lapack import dposv
 
 from drivers.config import Scenario
-from drivers.robot_model import base_transform, home_rad, kinematic_urdf, limits_for
+from drivers.robot_model import base_transform, holder_frames, home_rad, kinematic_urdf, limits_for
 from hil.sampling import lab_from_sample_rotation
 
 #: Solutions closer than this in joint space (Euclidean norm over J1..J7, rad) are one.
@@ -114,6 +114,7 @@ class ArmKinematics:
         self.q_hi = self.q_max - limit_margin_rad
         self._reference_seeds: Optional[tuple[np.ndarray, ...]] = None
         self._eye6 = np.eye(6)
+        self._flange_from_cylinder = holder_frames(scenario.holder, scenario.sample)["cylinder"]
 
     # -----------------------------------------------------------------------------------
     # forward kinematics
@@ -125,6 +126,12 @@ class ArmKinematics:
     def flange_pose(self, q: np.ndarray) -> np.ndarray:
         """Lab-frame pose (4, 4) of the flange (panda_link8) at q (7,), rad."""
         return self._frame_pose(q, self.flange_id)
+
+    def cylinder_pose(self, q: np.ndarray) -> np.ndarray:
+        """Lab-frame pose (4, 4) of the holder's cylinder frame (``holder_frames`` 'cylinder':
+        bottom centre of the POM tube, z along its axis) at q (7,), rad: the pose the X-ray
+        detector is told (``Detector.expose``'s ``reported_pose``)."""
+        return self.flange_pose(q) @ self._flange_from_cylinder
 
     def _frame_pose(self, q: np.ndarray, frame_id: int) -> np.ndarray:
         pin.forwardKinematics(self.model, self.data, np.asarray(q, dtype=float))

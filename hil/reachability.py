@@ -1,13 +1,15 @@
 """The paper's reachability study in one command: plan every gripper x trajectory combination
 and the two theoretical scene variants, execute each plan through the arm driver (without
 injected faults: reflexes come from the box's own checks), and tabulate planned / potential
-and executed / planned way-points, with a coverage map per case. The two theoretical variants
+executed / planned and calibrated / executed way-points (with the configured detector), with
+a coverage map per case. The two theoretical variants
 (obstacles removed from the planning scene) are planned only: the simulated lab still holds
 those obstacles, as the real one would."""
 
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +17,7 @@ import numpy as np
 from drivers.config import Scenario
 from hil.planner import plan_acquisition
 from hil.report import reachability_table, write_csv
-from hil.results import stats_row, waypoint_outcomes, write_run_report
+from hil.results import calibrated_count, stats_row, waypoint_outcomes, write_run_report
 
 #: (gripper, trajectory, scene variant, the paper's reachability in %)
 CASES = (
@@ -43,6 +45,7 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
     from drivers.factory import make_arm
     from hil.acquisition import Acquisition, write_scenario
     from hil.journal import read_journal
+    from hil.projections import imaging
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -53,28 +56,33 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
         plan = plan_acquisition(sc, progress=progress, log=lambda s: print("  " + s)).plan
         run_dir = out_dir / f"{gripper}-{trajectory}-{variant}"
         if run_dir.exists():
-            for f in run_dir.iterdir():
-                f.unlink()
-        run_dir.mkdir(exist_ok=True)
+            shutil.rmtree(run_dir)
+        run_dir.mkdir(parents=True)
         write_scenario(sc, run_dir / "scenario.toml")
-        outcomes = None
+        outcomes, calibrated = None, None
         # the theoretical variants plan without obstacles the lab still has: plan only
         if execute and variant == "full":
-            with make_arm(sc) as arm:
-                Acquisition(sc, plan, arm, run_dir, log=lambda s: print("  " + s), progress=progress).run()
-            outcomes = waypoint_outcomes(plan, read_journal(run_dir / "journal.jsonl"))
+            log = lambda s: print("  " + s)  # noqa: E731
+            with make_arm(sc) as arm, imaging(sc, arm, run_dir, log) as (detector, pool):
+                Acquisition(sc, plan, arm, run_dir, log=log, progress=progress, detector=detector,
+                            pool=pool).run()
+            records = read_journal(run_dir / "journal.jsonl")
+            outcomes = waypoint_outcomes(plan, records)
+            calibrated = calibrated_count(records)
             write_run_report(run_dir, sc, plan)
-        row = stats_row(sc, plan, outcomes)
+        row = stats_row(sc, plan, outcomes, calibrated)
         rows.append(row)
-        ex = ((" - |" if execute else "") if row.executed is None else
-              f" {row.executed} / {row.planned} ({100.0 * row.executed / max(row.planned, 1):.1f} %) |")
+        ex = ((" - | - |" if execute else "") if row.executed is None else
+              f" {row.executed} / {row.planned} ({100.0 * row.executed / max(row.planned, 1):.1f} %) |"
+              + (" - |" if row.calibrated is None else
+                 f" {row.calibrated} / {row.executed} ({100.0 * row.calibrated / max(row.executed, 1):.1f} %) |"))
         lines.append(f"| {gripper} | {trajectory} | {variant} | {row.planned} / {row.potential} "
                      f"({100.0 * row.planned / row.potential:.1f} %) | {paper:.1f} % |{ex}")
     write_csv(out_dir / "table.csv", rows)
     head = "| gripper | trajectory | scene | planned / potential | paper |"
     rule = "|---|---|---|---|---|"
     if execute:
-        head, rule = head + " executed / planned |", rule + "---|"
+        head, rule = head + " executed / planned | calibrated / executed |", rule + "---|---|"
     text = head + "\n" + rule + "\n" + "\n".join(lines)
     (out_dir / "table.txt").write_text(text + "\n\n" + reachability_table(rows) + "\n")
     return text

@@ -33,7 +33,7 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-__all__ = ["StatsRow", "format_ratio", "percent_tenths", "reachability_table", "write_csv",
+__all__ = ["StatsRow", "PAPER_ROWS", "format_ratio", "percent_tenths", "reachability_table", "write_csv",
            "coverage_map", "directions_to_lonlat", "MAP_STATUSES"]
 
 
@@ -104,6 +104,15 @@ class StatsRow:
     def calibration(self) -> str:
         return format_ratio(self.calibrated, None if self.calibrated is None else self.executed)
 
+
+#: The paper's "Trajectory poses statistics" (Pekel et al., the table of the same name):
+#: straight / curved gripper, circular (900 way-points) / spherical (1200) trajectory.
+PAPER_ROWS: tuple[StatsRow, ...] = (
+    StatsRow("straight", "circular", "paper", 900, 900, 900, 896),
+    StatsRow("straight", "spherical", "paper", 1200, 909, 867, 860),
+    StatsRow("curved", "circular", "paper", 900, 835, 835, 833),
+    StatsRow("curved", "spherical", "paper", 1200, 979, 965, 946),
+)
 
 _SECTIONS = (
     ("Reachability statistics", "way-points with successful motion planning / potential way-points",

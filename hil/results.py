@@ -1,15 +1,36 @@
-"""A run's statistics and coverage map, from its plan and journal."""
+"""A run's statistics, coverage map and calibrated geometry, from its plan and journal.
+
+Calibrated geometry (``geometry/`` in the run directory), for the views fit for
+reconstruction: way-point exposures (not homing) whose calibration succeeded, in exposure
+order. The reconstruction (object) frame is the SAMPLE frame: the holder's cylinder frame
+moved along its axis to the sample centre (``holder_frames(...)['sample_centre']``), so the
+sample's reconstruction is centred on the origin; millimetres.
+
+* ``views.csv``: every exposure, one row: exposure, image, waypoint, homing, use,
+  calibrated, reason, detected, rejected, matched, rms_px, and the 3x4 projection matrix
+  (p00..p23, row-major; object mm -> homogeneous (col, row) pixels; empty if not calibrated).
+* ``usable.txt``: the image names of the views fit for reconstruction, one a line; the rows
+  of the next three files follow this order.
+* ``projection_matrices.txt``: one 3x4 matrix a line (12 numbers, row-major).
+* ``astra_cone_vec.txt``: ASTRA ``cone_vec`` rows (12 numbers, object mm).
+* ``rtk_geometry.xml``: RTK ThreeDCircularProjectionGeometry.
+
+Conventions of the three forms: ``hil.geometry_export``.
+"""
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
 from drivers.config import Scenario
+from drivers.robot_model import holder_frames
 from hil.journal import read_journal
 from hil.plan_store import Plan
-from hil.report import StatsRow, coverage_map, reachability_table, write_csv
+from hil.report import PAPER_ROWS, StatsRow, coverage_map, reachability_table, write_csv
 
 
 def waypoint_outcomes(plan: Plan, records: list[dict]) -> np.ndarray:
@@ -24,12 +45,140 @@ def waypoint_outcomes(plan: Plan, records: list[dict]) -> np.ndarray:
     return out
 
 
-def stats_row(scenario: Scenario, plan: Plan, outcomes: "np.ndarray | None") -> StatsRow:
+def stats_row(scenario: Scenario, plan: Plan, outcomes: "np.ndarray | None",
+              calibrated: Optional[int] = None) -> StatsRow:
     planned = int(sum(s == "planned" for s in plan.status))
     executed = None if outcomes is None else int(np.sum(outcomes == "executed"))
     return StatsRow(gripper=scenario.holder.gripper, trajectory=scenario.trajectory.kind,
                     variant=scenario.planning.scene, potential=len(plan.status), planned=planned,
-                    executed=executed, calibrated=None)
+                    executed=executed, calibrated=calibrated if executed is not None else None)
+
+
+def calibrations(records: list[dict]) -> dict[int, dict]:
+    """The last ``calibration`` record of each exposure index."""
+    return {int(r["exposure"]): r for r in records if r["type"] == "calibration"}
+
+
+def image_exposures(records: list[dict]) -> list[dict]:
+    """The ``exposure`` records that have an image, in exposure order."""
+    return sorted((r for r in records if r["type"] == "exposure" and "exposure" in r), key=lambda r: r["exposure"])
+
+
+def usable_exposures(records: list[dict]) -> list[dict]:
+    """Way-point exposures (not homing) whose calibration succeeded, in exposure order: the
+    views fit for reconstruction (the "calibrated" of the paper's table)."""
+    cal = calibrations(records)
+    return [r for r in image_exposures(records) if r.get("use") and not r.get("homing")
+            and cal.get(int(r["exposure"]), {}).get("ok")]
+
+
+def calibrated_count(records: list[dict]) -> Optional[int]:
+    """How many way-point images were calibrated; None when the run took no images."""
+    return len(usable_exposures(records)) if image_exposures(records) else None
+
+
+def lab_from_object(scenario: Scenario, lab_from_cylinder: np.ndarray) -> np.ndarray:
+    """4x4 lab-from-object (the sample frame, see the module docstring) of a cylinder pose."""
+    frames = holder_frames(scenario.holder, scenario.sample)
+    cylinder_from_sample = np.linalg.inv(frames["cylinder"]) @ frames["sample_centre"]
+    return np.asarray(lab_from_cylinder, float) @ cylinder_from_sample
+
+
+def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geometry) -> list[dict]:
+    """Write ``geometry/`` (see the module docstring); returns the usable exposure records."""
+    from hil.geometry_export import astra_cone_vec, projection_matrix, write_rtk_geometry
+
+    out = Path(run_dir) / "geometry"
+    out.mkdir(parents=True, exist_ok=True)
+    cal = calibrations(records)
+    usable, mats, vecs, views = usable_exposures(records), [], [], []
+    usable_ids = {int(r["exposure"]) for r in usable}
+    header = ["exposure", "image", "waypoint", "homing", "use", "calibrated", "reason", "detected", "rejected",
+              "matched", "rms_px"] + [f"p{i}{j}" for i in range(3) for j in range(4)]
+    rows = [header]
+    for r in image_exposures(records):
+        c = cal.get(int(r["exposure"]))
+        ok = bool(c and c["ok"])
+        p = None
+        if ok:
+            obj = lab_from_object(scenario, np.asarray(c["pose"]))
+            p = projection_matrix(geometry, obj)
+            if int(r["exposure"]) in usable_ids:
+                mats.append(p.ravel())
+                vecs.append(astra_cone_vec(geometry, obj))
+                views.append((geometry, obj))
+        rows.append([r["exposure"], r["image"], r["waypoint"], int(bool(r.get("homing"))), int(bool(r.get("use"))),
+                     int(ok), "" if c is None else ("" if ok else c["reason"]),
+                     "" if c is None else c["detected"], "" if c is None else c["rejected"],
+                     "" if c is None else c["matched"], "" if c is None else f"{c['rms_px']:.4f}"]
+                    + ([f"{v:.10g}" for v in p.ravel()] if p is not None else [""] * 12))
+    with open(out / "views.csv", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    (out / "usable.txt").write_text("".join(f"{r['image']}\n" for r in usable))
+    np.savetxt(out / "projection_matrices.txt", np.array(mats).reshape(-1, 12), fmt="%.10g",
+               header="3x4 projection matrices (row-major), object (sample) frame mm -> homogeneous (col, row) px; "
+                      "one view per line, in the order of usable.txt")
+    np.savetxt(out / "astra_cone_vec.txt", np.array(vecs).reshape(-1, 12), fmt="%.10g",
+               header="ASTRA cone_vec: srcX srcY srcZ dX dY dZ uX uY uZ vX vY vZ, object (sample) frame mm; "
+                      "order of usable.txt")
+    write_rtk_geometry(out / "rtk_geometry.xml", views)
+    return usable
+
+
+def calibration_text(scenario: Scenario, records: list[dict], geometry) -> str:
+    """Calibration statistics of the run's images: counts, reasons of failures, segmentation
+    and fit numbers, times; and, where the simulator recorded the truth, the accuracy."""
+    from hil.calibration import HelixCalibrator, pose_error, reprojection_error_px, sample_volume_points
+
+    cal = calibrations(records)
+    exps = image_exposures(records)
+    if not exps:
+        return ""
+    done = [(r, cal[int(r["exposure"])]) for r in exps if int(r["exposure"]) in cal]
+    ok = [(r, c) for r, c in done if c["ok"]]
+    lines = [f"calibration: {len(ok)} of {len(done)} calibrated images ({len(exps) - len(done)} not calibrated yet); "
+             f"false-positive rejection {'on' if scenario.calibration.reject_false_positives else 'OFF'}"]
+    if done:
+        med = lambda key: float(np.median([c[key] for _, c in done]))  # noqa: E731
+        lines.append(f"  per image (median): {med('detected'):.0f} circle candidates, {med('rejected'):.0f} rejected "
+                     f"as false positives, {med('matched'):.0f} spheres matched")
+        if ok:
+            lines.append(f"  RMS residual of the calibrated: median {np.median([c['rms_px'] for _, c in ok]):.3f} px")
+        ms = [sum(c["times_ms"].values()) for _, c in done if c["times_ms"]]
+        if ms:
+            lines.append(f"  time per image: median {np.median(ms):.1f} ms (segment + match + optimise, one core)")
+        reasons: dict[str, int] = {}
+        for _, c in done:
+            if not c["ok"]:
+                key = c["reason"].split(" (")[0]
+                key = "fewer matched spheres than calibration.min_spheres" if "min_spheres" in key else key
+                key = "RMS residual above calibration.max_rms_px" if "max_rms_px" in key else key
+                reasons[key] = reasons.get(key, 0) + 1
+        for k, n in sorted(reasons.items(), key=lambda kv: -kv[1]):
+            lines.append(f"  failed: {n} x {k}")
+    truth = [(r, c) for r, c in ok if "sim_true_pose" in r]
+    if truth and geometry is not None:
+        calib = HelixCalibrator.from_scenario(scenario, geometry)
+        p = geometry.projection_matrix()
+        pts = sample_volume_points(scenario)
+        centre = calib.helix.mean(axis=0)
+        err, err0, across, along, rot = [], [], [], [], []
+        for r, c in truth:
+            t = np.asarray(r["sim_true_pose"])
+            err.append(reprojection_error_px(p, np.asarray(c["pose"]), t, pts).max())
+            err0.append(reprojection_error_px(p, np.asarray(r["reported_pose"]), t, pts).max())
+            e = pose_error(np.asarray(c["pose"]), t, geometry.source_m, centre)
+            across.append(e["across_m"] * 1e3)
+            along.append(abs(e["along_m"]) * 1e3)
+            rot.append(np.degrees(e["rotation_rad"]))
+        q = lambda a: f"median {np.median(a):.3f}, p95 {np.percentile(a, 95):.3f}"  # noqa: E731
+        lines += ["  accuracy against the simulator's true pose (calibrated images):",
+                  f"    reprojection of the sample volume, worst of 27 points per view (px): {q(err)}"
+                  f"  [sensor pose: {q(err0)}]",
+                  f"    helix-centre error across the beam (mm): {q(across)}",
+                  f"    helix-centre error along the beam (mm, weakly observable in one view): {q(along)}",
+                  f"    rotation error (deg): {q(rot)}"]
+    return "\n".join(lines) + "\n"
 
 
 def lon_lat(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -40,14 +189,22 @@ def lon_lat(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def write_run_report(run_dir: Path, scenario: Scenario, plan: Plan) -> str:
     """Write report.txt, stats.csv and coverage.png into ``run_dir``; returns the text."""
     run_dir = Path(run_dir)
+    from hil.projections import load_geometry
+
     records = read_journal(run_dir / "journal.jsonl")
     outcomes = waypoint_outcomes(plan, records)
-    row = stats_row(scenario, plan, outcomes)
+    geometry = load_geometry(run_dir)
+    if geometry is not None and image_exposures(records):
+        write_geometry(run_dir, scenario, records, geometry)
+    row = stats_row(scenario, plan, outcomes, calibrated_count(records))
     reflexes = sum(1 for r in records if r["type"] == "reflex")
     homing = sum(1 for r in records if r["type"] == "exposure" and r.get("homing"))
-    text = reachability_table([row])
+    text = ("This run, next to the paper's four experiments (Pekel et al.; column '(paper)'):\n\n"
+            + reachability_table([row, *PAPER_ROWS]))
     text += (f"\n\nreflexes: {reflexes}, homing exposures (not for use): {homing}, "
              f"pending way-points: {int(np.sum(outcomes == 'pending'))}\n")
+    if geometry is not None:
+        text += "\n" + calibration_text(scenario, records, geometry)
     (run_dir / "report.txt").write_text(text)
     write_csv(run_dir / "stats.csv", [row])
     lon, lat = lon_lat(plan.directions)

@@ -13,7 +13,7 @@ from drivers.config import Scenario
 from drivers.detector import Detector, Exposure
 from sim import phantom
 from sim.xray import (ConeBeamGeometry, beer_lambert, box_path_length, cylinder_path_length, pixel_window,
-                      sphere_path_length)
+                      sphere_chords_window)
 
 
 def gain_map(rows: int, cols: int, seed: int, amplitude: float = 0.02, terms: int = 6) -> np.ndarray:
@@ -40,22 +40,29 @@ def _crop(geometry: ConeBeamGeometry, rs: slice, cs: slice) -> ConeBeamGeometry:
     return ConeBeamGeometry(geometry.source_m, centre, geometry.u_m, geometry.v_m, cols, rows)
 
 
-def solid_path_length(geometry: ConeBeamGeometry, solid: phantom.Solid) -> np.ndarray:
-    """(rows, cols) path length (m, unsigned) through one solid given in the LAB frame.
-    Boxes and cylinders are only traced in the window their bounding box projects to."""
+def solid_path_window(geometry: ConeBeamGeometry, solid: phantom.Solid):
+    """(row slice, col slice, path lengths (m, unsigned)) of one solid given in the LAB frame,
+    over the window of pixels its bounding box projects to; None if it misses the detector."""
     q = solid.params
     if solid.kind == "sphere":
-        return sphere_path_length(geometry, np.asarray(q["centre"])[None, :], float(q["radius"]))
-    out = np.zeros((geometry.rows, geometry.cols))
+        return sphere_chords_window(geometry, q["centre"], float(q["radius"]))
     win = pixel_window(geometry, solid.bounding_points())
     if win is None:
-        return out
+        return None
     rs, cs = win
     sub = _crop(geometry, rs, cs)
     if solid.kind == "cylinder":
-        out[rs, cs] = cylinder_path_length(sub, q["base"], q["axis"], float(q["radius"]), float(q["height"]))
-    else:
-        out[rs, cs] = box_path_length(sub, q["centre"], q["rotation"], q["half_extents"])
+        return rs, cs, cylinder_path_length(sub, q["base"], q["axis"], float(q["radius"]), float(q["height"]))
+    return rs, cs, box_path_length(sub, q["centre"], q["rotation"], q["half_extents"])
+
+
+def solid_path_length(geometry: ConeBeamGeometry, solid: phantom.Solid) -> np.ndarray:
+    """(rows, cols) path length (m, unsigned) through one solid given in the LAB frame."""
+    out = np.zeros((geometry.rows, geometry.cols))
+    hit = solid_path_window(geometry, solid)
+    if hit is not None:
+        rs, cs, values = hit
+        out[rs, cs] = values
     return out
 
 
@@ -64,7 +71,10 @@ def path_lengths(geometry: ConeBeamGeometry, solids_lab: Sequence[phantom.Solid]
     by: dict[str, np.ndarray] = {}
     for s in solids_lab:
         acc = by.setdefault(s.material, np.zeros((geometry.rows, geometry.cols)))
-        acc += s.sign * solid_path_length(geometry, s)
+        hit = solid_path_window(geometry, s)
+        if hit is not None:
+            rs, cs, values = hit
+            acc[rs, cs] += s.sign * values
     for acc in by.values():
         np.maximum(acc, 0.0, out=acc)
     return by
@@ -128,13 +138,14 @@ class SimDetector(Detector):
         rng = np.random.default_rng([self.seed, int(index)]) if self.noise else None
         return beer_lambert(lengths, self.mu_per_m, self.photons, self.gain, rng)
 
-    def expose(self, time_s: float, reported_pose: np.ndarray, exposure_s: float) -> Exposure:
+    def expose(self, time_s: float, reported_pose: np.ndarray, exposure_s: float,
+               index: Optional[int] = None) -> Exposure:
         if self._closed:
             raise RuntimeError("SimDetector is closed")
         true_pose = np.array(self.true_pose_source(), dtype=float)
-        index = self._index
+        index = self._index if index is None else int(index)
         image = self.render(true_pose, index)
-        self._index += 1
+        self._index = index + 1
         return Exposure(image=image, time_s=float(time_s), binning=self.binning, exposure_s=float(exposure_s),
                         reported_pose=np.array(reported_pose, dtype=float), index=index,
                         metadata={"true_pose": true_pose, "photons": self.photons, "seed": self.seed,

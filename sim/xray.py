@@ -3,15 +3,8 @@
 Frames and units. Lab frame as in ``drivers.config``: origin at the isocentre, x along the
 central ray from the source to the detector, z up; lengths in m.
 
-Detector convention (chosen here). Seen from the source looking along +x with z up, the
-column index grows to the right and the row index grows downwards, as in an image:
-
-* ``u_m`` (one column step) points along lab **-y** (times the binned pixel pitch),
-* ``v_m`` (one row step) points along lab **-z** (times the binned pixel pitch),
-* pixel (col, row) = (0, 0) is the *centre* of the first pixel; pixel centres are at
-  ``detector_centre + (col - (cols-1)/2) u + (row - (rows-1)/2) v``, so the principal point
-  (foot of the perpendicular from the source) of the static lab geometry is at
-  ((cols-1)/2, (rows-1)/2), e.g. (359.5, 359.5) for 720 x 720 binned pixels.
+The detector geometry and its pixel convention are ``drivers.detector.ConeBeamGeometry``
+(re-exported here).
 
 Path lengths are exact line integrals (m) along the segment from the source to each pixel
 centre (a point-sampled detector: no pixel-area integration, no focal-spot blur). Everything
@@ -20,12 +13,11 @@ beyond the detector or behind the source does not count.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Mapping, Optional
 
 import numpy as np
 
-from drivers.config import LabConfig
+from drivers.detector import ConeBeamGeometry, _vec3  # noqa: F401  (re-exported: the geometry is an interface)
 
 #: Approximate linear attenuation coefficients (1/m) at an effective energy of about 30 keV
 #: (a plausible effective energy of a ~45 kV tungsten spectrum behind a little filtration).
@@ -39,120 +31,6 @@ MU_PER_M: dict[str, float] = {
     "pom": 47.0,
     "pvc": 160.0,
 }
-
-
-def _vec3(x, name: str) -> np.ndarray:
-    a = np.asarray(x, dtype=float).reshape(-1)
-    if a.shape != (3,):
-        raise ValueError(f"{name} must have 3 components, got shape {np.shape(x)}")
-    return a
-
-
-@dataclass(frozen=True)
-class ConeBeamGeometry:
-    """A point source and a flat detector of ``rows`` x ``cols`` pixels.
-
-    ``u_m``/``v_m`` are the lab vectors of one column/row step (direction times pitch);
-    ``detector_centre_m`` is the centre of the active area (see the module docstring for
-    the pixel-index convention). u and v need not be orthogonal to the source direction,
-    but must not be parallel to each other.
-    """
-
-    source_m: np.ndarray
-    detector_centre_m: np.ndarray
-    u_m: np.ndarray
-    v_m: np.ndarray
-    cols: int
-    rows: int
-
-    def __post_init__(self):
-        for name in ("source_m", "detector_centre_m", "u_m", "v_m"):
-            object.__setattr__(self, name, _vec3(getattr(self, name), name))
-        if int(self.cols) < 1 or int(self.rows) < 1:
-            raise ValueError("cols and rows must be >= 1")
-        object.__setattr__(self, "cols", int(self.cols))
-        object.__setattr__(self, "rows", int(self.rows))
-        if np.linalg.norm(np.cross(self.u_m, self.v_m)) == 0.0:
-            raise ValueError("u_m and v_m must not be parallel")
-
-    @classmethod
-    def from_lab(cls, lab: LabConfig, binning: int = 4) -> "ConeBeamGeometry":
-        """The lab's static geometry: source at (-SID, 0, 0), detector centre at
-        (+isocentre-to-detector, 0, 0), u along -y, v along -z, pitch x binning,
-        ``detector_cols // binning`` x ``detector_rows // binning`` pixels."""
-        if int(binning) < 1:
-            raise ValueError("binning must be >= 1")
-        b = int(binning)
-        pitch = lab.detector_pixel_pitch_m * b
-        return cls(source_m=np.array([-lab.source_to_isocentre_m, 0.0, 0.0]),
-                   detector_centre_m=np.array([lab.isocentre_to_detector_m, 0.0, 0.0]),
-                   u_m=np.array([0.0, -pitch, 0.0]), v_m=np.array([0.0, 0.0, -pitch]),
-                   cols=lab.detector_cols // b, rows=lab.detector_rows // b)
-
-    # -- pixels ---------------------------------------------------------------------------
-
-    @property
-    def first_pixel_m(self) -> np.ndarray:
-        """Lab position of the centre of pixel (col, row) = (0, 0)."""
-        return (self.detector_centre_m - 0.5 * (self.cols - 1) * self.u_m
-                - 0.5 * (self.rows - 1) * self.v_m)
-
-    @property
-    def principal_point(self) -> np.ndarray:
-        """(col, row) of the foot of the perpendicular from the source onto the detector."""
-        n = np.cross(self.u_m, self.v_m)
-        n = n / np.linalg.norm(n)
-        foot = self.source_m + np.dot(self.detector_centre_m - self.source_m, n) * n
-        return self._plane_coords(foot[None, :])[0]
-
-    def pixel_centres(self) -> np.ndarray:
-        """(rows, cols, 3) lab positions of the pixel centres, m."""
-        c = np.arange(self.cols, dtype=float)
-        r = np.arange(self.rows, dtype=float)
-        return (self.first_pixel_m[None, None, :] + c[None, :, None] * self.u_m[None, None, :]
-                + r[:, None, None] * self.v_m[None, None, :])
-
-    def _plane_coords(self, p: np.ndarray) -> np.ndarray:
-        """(col, row) of points lying in the detector plane (least squares in (u, v))."""
-        a = np.stack([self.u_m, self.v_m], axis=1)  # 3x2
-        sol, *_ = np.linalg.lstsq(a, (p - self.first_pixel_m).T, rcond=None)
-        return sol.T
-
-    # -- projection -----------------------------------------------------------------------
-
-    def project_points(self, points) -> np.ndarray:
-        """(N, 2) pixel coordinates (col, row) of lab points (N, 3), by intersecting the
-        ray from the source through each point with the detector plane. Points in the
-        plane through the source parallel to the detector give inf/nan."""
-        p = np.atleast_2d(np.asarray(points, dtype=float))
-        n = np.cross(self.u_m, self.v_m)
-        d = p - self.source_m
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.dot(self.detector_centre_m - self.source_m, n) / (d @ n)
-        hit = self.source_m + t[:, None] * d
-        return self._plane_coords(hit)
-
-    def projection_matrix(self) -> np.ndarray:
-        """3x4 matrix P with P @ (x, y, z, 1) proportional to (col, row, 1), lab in m.
-
-        With A = [u, v, first_pixel - source] (columns), a point X and its pixel (c, r)
-        satisfy X - S = lambda * A (c, r, 1), hence P = A^-1 [I | -S]; the third
-        homogeneous coordinate is positive for points in front of the source.
-        """
-        a = np.stack([self.u_m, self.v_m, self.first_pixel_m - self.source_m], axis=1)
-        ainv = np.linalg.inv(a)
-        return np.hstack([ainv, -(ainv @ self.source_m)[:, None]])
-
-    def rays(self, row_slice: slice = slice(None), col_slice: slice = slice(None)):
-        """Unit directions (r, c, 3) and lengths (r, c) from the source to the pixel centres
-        of a window."""
-        c = np.arange(self.cols, dtype=float)[col_slice]
-        r = np.arange(self.rows, dtype=float)[row_slice]
-        p = (self.first_pixel_m[None, None, :] + c[None, :, None] * self.u_m[None, None, :]
-             + r[:, None, None] * self.v_m[None, None, :])
-        d = p - self.source_m
-        length = np.linalg.norm(d, axis=-1)
-        return d / length[..., None], length
 
 
 # ---------------------------------------------------------------------------------------
@@ -199,20 +77,30 @@ def sphere_path_length(geometry: ConeBeamGeometry, centres, radius: float) -> np
     if c.shape[1] != 3:
         raise ValueError("centres must be (N, 3)")
     out = np.zeros((geometry.rows, geometry.cols))
-    r2 = float(radius) ** 2
     for centre in c:
-        win = pixel_window(geometry, centre + float(radius) * _CUBE)
-        if win is None:
-            continue
-        rs, cs = win
-        e, length = geometry.rays(rs, cs)
-        w = centre - geometry.source_m
-        tc = e @ w  # parameter of the closest approach
-        d2 = np.dot(w, w) - tc * tc
-        half = np.sqrt(np.maximum(r2 - d2, 0.0))
-        chord = _clip_interval(tc - half, tc + half, length)
-        out[rs, cs] += np.where(d2 < r2, chord, 0.0)
+        hit = sphere_chords_window(geometry, centre, radius)
+        if hit is not None:
+            rs, cs, chord = hit
+            out[rs, cs] += chord
     return out
+
+
+def sphere_chords_window(geometry: ConeBeamGeometry, centre, radius: float):
+    """(row slice, col slice, chords (m)) of one sphere in the window of pixels its projected
+    bounding cube covers, or None if it misses the detector."""
+    centre = _vec3(centre, "centre")
+    win = pixel_window(geometry, centre + float(radius) * _CUBE)
+    if win is None:
+        return None
+    rs, cs = win
+    e, length = geometry.rays(rs, cs)
+    w = centre - geometry.source_m
+    tc = e @ w  # parameter of the closest approach
+    d2 = np.dot(w, w) - tc * tc
+    r2 = float(radius) ** 2
+    half = np.sqrt(np.maximum(r2 - d2, 0.0))
+    chord = _clip_interval(tc - half, tc + half, length)
+    return rs, cs, np.where(d2 < r2, chord, 0.0)
 
 
 def cylinder_path_length(geometry: ConeBeamGeometry, base_point, axis_unit, radius: float,

@@ -187,7 +187,7 @@ hutch_size_m = [3.1, 4.0, 2.0]
 
 # (id, TOML text or dict, key, bad value as printed, what is allowed)
 BAD = [
-    ("unknown-top-level", 'colour = "red"', "colour", "'red'", "allowed keys here: box, cameras, demo, driver"),
+    ("unknown-top-level", 'colour = "red"', "colour", "'red'", "allowed keys here: box, calibration, cameras, demo, detector, driver"),
     ("unknown-nested", "[lab]\ntable_hieght_m = 1.0", "lab.table_hieght_m", "1.0",
      "allowed keys here: detector_cols, detector_housing_depth_m"),
     ("unknown-fault-key", '[[faults]]\nkind = "reflex"\nmotion = 1\nwhen = 3', "faults[0].when", "3",

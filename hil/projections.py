@@ -1,0 +1,231 @@
+"""Projections of a run: TIFF files, calibration in a worker pool beside the arm, and the
+journal records the results become.
+
+Files (in the run directory):
+
+* ``projections/exp_NNNNN.tif``: exposure NNNNN (0-based, in the order taken), the uint16
+  binned detector image as the detector returned it (no flat-field correction), with a JSON
+  ImageDescription: exposure index, way-point (-1: homing), homing, box time (s), binning,
+  exposure time (s), reported pose (4x4 lab-from-cylinder, m).
+
+Calibration runs in ``calibration.workers`` processes (``0``: in the main process, in line).
+Each worker reads the TIFF back from disk, so what is calibrated is what was saved and a
+resumed run can calibrate exposures a killed run did not get to. The main process journals
+each result as a ``calibration`` record as soon as it is ready, so a kill loses no finished
+calibration.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator, Optional
+
+import numpy as np
+
+from drivers.config import Scenario
+
+PROJECTIONS_DIR = "projections"
+
+
+def projection_name(index: int) -> str:
+    """The file name (relative to the run directory) of exposure ``index``."""
+    return f"{PROJECTIONS_DIR}/exp_{int(index):05d}.tif"
+
+
+def write_projection(run_dir: Path, index: int, image: np.ndarray, meta: dict) -> str:
+    """Write one exposure as TIFF (written to a temporary name, then renamed: a kill never
+    leaves half a file under the final name). Returns the name relative to ``run_dir``."""
+    import tifffile
+
+    from hil.journal import _plain
+
+    name = projection_name(index)
+    path = Path(run_dir) / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tif.part")
+    tifffile.imwrite(tmp, np.asarray(image), description=json.dumps(_plain(meta)), metadata=None)
+    tmp.replace(path)
+    return name
+
+
+def read_projection(path: "str | Path") -> tuple[np.ndarray, dict]:
+    """(image, metadata) of a projection TIFF written by ``write_projection``."""
+    import tifffile
+
+    with tifffile.TiffFile(path) as tif:
+        page = tif.pages[0]
+        image = page.asarray()
+        desc = page.description
+    try:
+        meta = json.loads(desc) if desc else {}
+    except json.JSONDecodeError:
+        meta = {}
+    return image, meta
+
+
+GEOMETRY_FILE = "geometry/detector.json"
+
+
+def save_geometry(run_dir: Path, geometry) -> None:
+    """Write the detector's static geometry (lab frame, m) to ``geometry/detector.json``."""
+    path = Path(run_dir) / GEOMETRY_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {"frame": "lab (origin at the isocentre, x from the source to the detector, z up), metres",
+            "source_m": list(map(float, geometry.source_m)),
+            "detector_centre_m": list(map(float, geometry.detector_centre_m)),
+            "u_m": list(map(float, geometry.u_m)), "v_m": list(map(float, geometry.v_m)),
+            "cols": int(geometry.cols), "rows": int(geometry.rows)}
+    path.write_text(json.dumps(data, indent=1) + "\n")
+
+
+def load_geometry(run_dir: Path):
+    """The ``ConeBeamGeometry`` saved by ``save_geometry``, or None if the run has none."""
+    from drivers.detector import ConeBeamGeometry
+
+    path = Path(run_dir) / GEOMETRY_FILE
+    if not path.exists():
+        return None
+    d = json.loads(path.read_text())
+    return ConeBeamGeometry(np.array(d["source_m"]), np.array(d["detector_centre_m"]), np.array(d["u_m"]),
+                            np.array(d["v_m"]), int(d["cols"]), int(d["rows"]))
+
+
+# ---------------------------------------------------------------------------------------
+# the worker side
+
+_CALIBRATOR = None
+
+
+def _init_worker(scenario: Scenario, geometry) -> None:
+    global _CALIBRATOR
+    from hil.calibration import HelixCalibrator
+
+    _CALIBRATOR = HelixCalibrator.from_scenario(scenario, geometry)
+
+
+def result_fields(result) -> dict:
+    """The journal fields of a ``CalibrationResult``."""
+    return {"ok": bool(result.ok), "reason": result.reason, "pose": result.pose, "rms_px": result.rms_px,
+            "detected": result.detected, "rejected": result.rejected, "matched": result.matched,
+            "times_ms": result.times_ms}
+
+
+def _calibrate_file(path: str, reported_pose: np.ndarray, calibrator=None) -> dict:
+    """Calibrate one saved projection; never raises for a bad image (the reason says why)."""
+    from hil.calibration import ImageError
+
+    cal = calibrator or _CALIBRATOR
+    try:
+        image, _ = read_projection(path)
+        return result_fields(cal.calibrate(image, reported_pose))
+    except (ImageError, OSError, ValueError) as exc:
+        return {"ok": False, "reason": f"bad image {Path(path).name}: {exc}", "pose": np.asarray(reported_pose),
+                "rms_px": float("nan"), "detected": 0, "rejected": 0, "matched": 0, "times_ms": {}}
+
+
+# ---------------------------------------------------------------------------------------
+# the pool
+
+class CalibrationPool:
+    """Calibrates projections beside the arm.
+
+    Args:
+        scenario: the run's scenario (``calibration`` section; holder geometry).
+        geometry: the detector's ``ConeBeamGeometry``.
+        run_dir: the run directory (image names are relative to it).
+    """
+
+    def __init__(self, scenario: Scenario, geometry, run_dir: Path):
+        self.run_dir = Path(run_dir)
+        self.workers = int(scenario.calibration.workers)
+        self._pending: dict[int, Future] = {}
+        self._done: list[tuple[int, dict]] = []
+        if self.workers > 0:
+            # spawn, not fork: the main process holds a pybullet client and threads
+            ctx = multiprocessing.get_context("spawn")
+            self._pool: Optional[ProcessPoolExecutor] = ProcessPoolExecutor(
+                self.workers, mp_context=ctx, initializer=_init_worker, initargs=(scenario, geometry))
+            self._calibrator = None
+        else:
+            from hil.calibration import HelixCalibrator
+
+            self._pool = None
+            self._calibrator = HelixCalibrator.from_scenario(scenario, geometry)
+
+    def submit(self, index: int, image_name: str, reported_pose: np.ndarray) -> None:
+        """Queue exposure ``index`` (its TIFF ``image_name``) for calibration."""
+        path = str(self.run_dir / image_name)
+        pose = np.asarray(reported_pose, dtype=float)
+        if self._pool is None:
+            self._done.append((int(index), _calibrate_file(path, pose, self._calibrator)))
+        else:
+            self._pending[int(index)] = self._pool.submit(_calibrate_file, path, pose)
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def finished(self, wait: bool = False) -> list[tuple[int, dict]]:
+        """(exposure index, result fields) of the calibrations finished since the last call;
+        with ``wait``, blocks for at least one if any is pending."""
+        if wait and self._pending and not self._done:
+            from concurrent.futures import FIRST_COMPLETED
+            from concurrent.futures import wait as wait_futures
+
+            wait_futures(list(self._pending.values()), return_when=FIRST_COMPLETED)
+        for idx, fut in list(self._pending.items()):
+            if fut.done():
+                del self._pending[idx]
+                try:
+                    self._done.append((idx, fut.result()))
+                except Exception as exc:  # a crashed worker: record, do not lose the run
+                    self._done.append((idx, {"ok": False, "reason": f"calibration worker failed: "
+                                             f"{type(exc).__name__}: {exc}", "pose": None, "rms_px": float("nan"),
+                                             "detected": 0, "rejected": 0, "matched": 0, "times_ms": {}}))
+        out, self._done = self._done, []
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> "CalibrationPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@contextmanager
+def imaging(scenario: Scenario, arm, run_dir: Path,
+            log: Callable[[str], None] = print) -> Iterator[tuple[object, Optional[CalibrationPool]]]:
+    """The run's X-ray detector (``drivers.factory.make_detector``; None for "none") and
+    calibration pool (None without a detector or with ``calibration.enabled = false``);
+    saves the detector geometry into the run directory; closes both at the end."""
+    from drivers.factory import make_detector
+
+    detector = make_detector(scenario, arm)
+    pool = None
+    try:
+        if detector is not None:
+            g = detector.geometry
+            save_geometry(run_dir, g)
+            if scenario.calibration.enabled:
+                pool = CalibrationPool(scenario, g, run_dir)
+            how = ("off" if pool is None else
+                   f"in {pool.workers} worker process(es)" if pool.workers else "in the main process")
+            log(f"X-ray detector: {scenario.detector.backend}, {g.cols} x {g.rows} px (binning "
+                f"{scenario.detector.binning}); calibration {how}")
+        else:
+            log("X-ray detector: none (no images)")
+        yield detector, pool
+    finally:
+        if pool is not None:
+            pool.close()
+        if detector is not None:
+            detector.close()
