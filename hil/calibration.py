@@ -310,6 +310,16 @@ class HelixCalibrator:
         sol = least_squares(residuals, x0, method="lm", x_scale=np.array([1e-3] * 3 + [1e-3] * 3))
         return sol.x
 
+    def _too_few(self, matched: int, expected: np.ndarray) -> str:
+        """The reason for a failure with fewer than ``min_spheres`` matches."""
+        r = self.radius_px
+        inside = int(np.sum((expected[:, 0] >= r) & (expected[:, 0] <= self.shape[1] - 1 - r)
+                            & (expected[:, 1] >= r) & (expected[:, 1] <= self.shape[0] - 1 - r)))
+        why = ("the helix projects off the detector with the reported pose ("
+               f"{inside} of {len(expected)} spheres inside)" if inside < self.settings.min_spheres else
+               "spheres overlapping (helix edge-on to the beam) or hidden")
+        return f"{matched} spheres matched, fewer than calibration.min_spheres = {self.settings.min_spheres}: {why}"
+
     def calibrate(self, image: np.ndarray, reported_pose: np.ndarray) -> CalibrationResult:
         """Calibrate one image taken with the sensors reporting ``reported_pose`` (4x4
         lab-from-cylinder). Raises ImageError for an unusable image (wrong dtype, size, all
@@ -338,8 +348,7 @@ class HelixCalibrator:
         times = {"segment": (t1 - t0) * 1e3, "match": (t2 - t1) * 1e3}
         if len(pairs) < max(s.min_spheres, 4):
             times["optimise"] = 0.0
-            return CalibrationResult(False, f"{len(pairs)} spheres matched, fewer than calibration.min_spheres = "
-                                     f"{s.min_spheres} (helix edge-on to the beam or hidden?)", reported, reported,
+            return CalibrationResult(False, self._too_few(len(pairs), expected0), reported, reported,
                                      len(centres), rejected, len(pairs), float("nan"), times, pairs, centres)
         x = self._fit(reported, x, pivot, centres[pairs[:, 0]], self.helix[pairs[:, 1]])
         for gate in s.gates_px:  # re-match with the refined pose under shrinking gates, refit
@@ -360,8 +369,7 @@ class HelixCalibrator:
         angle = float(np.linalg.norm(x[:3]))
         reason = ""
         if len(pairs) < s.min_spheres:
-            reason = (f"{len(pairs)} spheres matched, fewer than calibration.min_spheres = {s.min_spheres} "
-                      f"(helix edge-on to the beam or hidden?)")
+            reason = self._too_few(len(pairs), expected0)
         elif not rms <= s.max_rms_px:
             reason = f"RMS residual {rms:.3f} px above calibration.max_rms_px = {s.max_rms_px}"
         elif shift > s.max_correction_m or angle > s.max_correction_rad:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 from concurrent.futures import Future, ProcessPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
@@ -100,10 +101,27 @@ def load_geometry(run_dir: Path):
 _CALIBRATOR = None
 
 
-def _init_worker(scenario: Scenario, geometry) -> None:
+def _exit_with_parent(parent: int, period_s: float = 1.0) -> None:
+    """Exit this worker once its parent is gone (a killed run must not leave workers behind:
+    a pool's idle workers otherwise wait on their queue for ever)."""
+    import os
+    import threading
+    import time
+
+    def watch() -> None:
+        while True:
+            time.sleep(period_s)
+            if os.getppid() != parent:
+                os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _init_worker(scenario: Scenario, geometry, parent: int) -> None:
     global _CALIBRATOR
     from hil.calibration import HelixCalibrator
 
+    _exit_with_parent(parent)
     _CALIBRATOR = HelixCalibrator.from_scenario(scenario, geometry)
 
 
@@ -148,7 +166,8 @@ class CalibrationPool:
             # spawn, not fork: the main process holds a pybullet client and threads
             ctx = multiprocessing.get_context("spawn")
             self._pool: Optional[ProcessPoolExecutor] = ProcessPoolExecutor(
-                self.workers, mp_context=ctx, initializer=_init_worker, initargs=(scenario, geometry))
+                self.workers, mp_context=ctx, initializer=_init_worker,
+                initargs=(scenario, geometry, os.getpid()))
             self._calibrator = None
         else:
             from hil.calibration import HelixCalibrator

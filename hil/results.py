@@ -136,8 +136,11 @@ def calibration_text(scenario: Scenario, records: list[dict], geometry) -> str:
         return ""
     done = [(r, cal[int(r["exposure"])]) for r in exps if int(r["exposure"]) in cal]
     ok = [(r, c) for r, c in done if c["ok"]]
-    lines = [f"calibration: {len(ok)} of {len(done)} calibrated images ({len(exps) - len(done)} not calibrated yet); "
-             f"false-positive rejection {'on' if scenario.calibration.reject_false_positives else 'OFF'}"]
+    homing = [c for r, c in done if r.get("homing")]
+    lines = [f"calibration: {len(ok) - sum(c['ok'] for c in homing)} of {len(done) - len(homing)} way-point images "
+             f"and {sum(c['ok'] for c in homing)} of {len(homing)} homing images calibrated"
+             + (f", {len(exps) - len(done)} not calibrated yet" if len(exps) > len(done) else "")
+             + f"; false-positive rejection {'on' if scenario.calibration.reject_false_positives else 'OFF'}"]
     if done:
         med = lambda key: float(np.median([c[key] for _, c in done]))  # noqa: E731
         lines.append(f"  per image (median): {med('detected'):.0f} circle candidates, {med('rejected'):.0f} rejected "
@@ -150,8 +153,7 @@ def calibration_text(scenario: Scenario, records: list[dict], geometry) -> str:
         reasons: dict[str, int] = {}
         for _, c in done:
             if not c["ok"]:
-                key = c["reason"].split(" (")[0]
-                key = "fewer matched spheres than calibration.min_spheres" if "min_spheres" in key else key
+                key = (c["reason"].split(": ", 1)[-1] if "min_spheres" in c["reason"] else c["reason"]).split(" (")[0]
                 key = "RMS residual above calibration.max_rms_px" if "max_rms_px" in key else key
                 reasons[key] = reasons.get(key, 0) + 1
         for k, n in sorted(reasons.items(), key=lambda kv: -kv[1]):

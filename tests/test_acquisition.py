@@ -182,6 +182,24 @@ def test_run_with_reflex_recovers_via_homing_and_resumes_at_the_next_waypoint(tm
     assert summary.complete and summary.executed == len(order) - 1 and summary.reflexes == 1
 
 
+def _status(pid: int) -> dict:
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return {}
+    return dict(line.split(":\t", 1) for line in text.splitlines() if ":\t" in line)
+
+
+def _children(pid: int) -> list[int]:
+    return [int(d.name) for d in Path("/proc").iterdir()
+            if d.name.isdigit() and _status(int(d.name)).get("PPid", "").strip() == str(pid)]
+
+
+def _alive(pid: int) -> bool:
+    st = _status(pid).get("State", "")
+    return bool(st) and not st.startswith("Z")
+
+
 def test_killed_run_resumes_and_records_every_waypoint_once(tmp_path):
     cfg = tmp_path / "scenario.toml"
     cfg.write_text(f"""
@@ -204,17 +222,26 @@ realtime = true
     journal = None
     deadline = time.monotonic() + 240
     killed_after = 0
+    workers: list[int] = []
     while time.monotonic() < deadline and proc.poll() is None:
         runs = list((tmp_path / "runs").glob("killtest-*/journal.jsonl"))
         if runs:
             journal = runs[0]
             killed_after = sum(1 for r in read_journal(journal) if r["type"] == "exposure")
             if killed_after >= 8:
+                workers = _children(proc.pid)
                 os.kill(proc.pid, signal.SIGKILL)  # no cleanup, as a crash or a power cut
                 break
         time.sleep(0.02)
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    # the killed run's calibration workers follow it within a few seconds
+    assert len(workers) >= 2, workers
+    t_end = time.monotonic() + 15
+    while workers and time.monotonic() < t_end:
+        workers = [w for w in workers if _alive(w)]
+        time.sleep(0.2)
+    assert not workers, f"calibration workers {workers} outlived the killed run"
     before = recorded_waypoints(read_journal(journal))
     assert len(before) >= 8
     res = subprocess.run(cmd + ["--resume", str(journal.parent), "--set", "sim.realtime=false"], cwd=ROOT,
@@ -229,3 +256,11 @@ realtime = true
     assert len(exposed) == len(set(exposed))
     assert sum(1 for r in recs if r["type"] == "start") == 2 and recs[-1]["type"] == "done"
     assert (journal.parent / "coverage.png").stat().st_size > 10_000
+    # images: numbered 0..n-1 across the kill, each on disk and calibrated (the resumed run
+    # calibrates what the killed one did not get to)
+    numbers = [r["exposure"] for r in recs if r["type"] == "exposure"]
+    assert sorted(numbers) == list(range(len(numbers)))
+    assert all((journal.parent / r["image"]).exists() for r in recs if r["type"] == "exposure")
+    calibrated = {r["exposure"] for r in recs if r["type"] == "calibration"}
+    assert calibrated == set(numbers)
+    assert not list((journal.parent / "projections").glob("*.part"))
