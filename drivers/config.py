@@ -333,11 +333,17 @@ class CalibrationConfig:
                                    0.0, 1000.0, lo_open=True)
     gates_px: tuple[float, ...] = _f((4.0, 2.0, 1.0), "px", "shrinking re-matching gates after each refit, "
                                      "binned px", 0.0, 1000.0, lo_open=True)
+    min_separation_px: float = _f(6.5, "px", "spheres whose projection lies closer than this to another "
+                                  "sphere's are not used (overlapping shadows bias the centres), binned px",
+                                  0.0, 1000.0)
     robust_scale_px: float = _f(0.5, "px", "soft-L1 loss scale of the pose fit, binned px", 0.0, 100.0,
                                 lo_open=True)
     min_spheres: int = _f(12, "", "fewest matched spheres for a successful calibration", 4, 1000)
     max_rms_px: float = _f(0.5, "px", "largest RMS residual of a successful calibration, binned px", 0.0, 100.0,
                            lo_open=True)
+    max_predicted_px: float = _f(0.1, "px", "largest predicted reprojection error of the sample volume (the "
+                                 "fit's covariance) of a successful calibration, binned px", 0.0, 100.0,
+                                 lo_open=True)
     max_correction_m: float = _f(0.01, "m", "largest plausible translation correction of the reported pose",
                                  0.0, 1.0, lo_open=True)
     max_correction_rad: float = _f(0.05, "rad", "largest plausible rotation correction of the reported pose",

@@ -15,13 +15,15 @@ pose the sensors report, this module finds where the holder truly was:
    a candidate farther than ``match_threshold_px`` from every projected sphere is dropped
    (screw heads, the edges of the sample).
 3. **Match**: each remaining candidate to its nearest projected sphere, one candidate per
-   sphere (the nearest).
+   sphere (the nearest); spheres projecting closer than ``min_separation_px`` to another
+   sphere are left out (overlapping shadows bias the centroids).
 4. **Refine** the 6-DoF pose with scipy's Levenberg-Marquardt (``least_squares(method='lm')``)
    on explicit correspondences, with a soft-L1 robust loss applied to the residuals, then
    re-match and refit under shrinking gates (``gates_px``).
-5. **Judge**: success needs at least ``min_spheres`` matched spheres and an RMS reprojection
-   residual at most ``max_rms_px`` (and a correction no larger than ``max_correction_m`` /
-   ``max_correction_rad``, a sanity bound). Poses with the helix edge-on to the beam, where
+5. **Judge**: success needs at least ``min_spheres`` matched spheres, an RMS reprojection
+   residual at most ``max_rms_px``, a predicted reprojection error of the sample volume (the
+   fit's covariance propagated to the sample's points) at most ``max_predicted_px``, and a
+   correction no larger than ``max_correction_m`` / ``max_correction_rad`` (a sanity bound). Poses with the helix edge-on to the beam, where
    the spheres overlap in the image, can fail: the result says so and why.
 
 With ``reject_false_positives = False`` step 2 is skipped and every candidate is matched to
@@ -115,6 +117,9 @@ class CalibrationResult:
         matched: spheres used in the final fit.
         rms_px: RMS reprojection residual of the final fit over the matched spheres
             (binned px; nan without a fit).
+        predicted_px: the fit's own estimate of its error where it matters: the largest
+            standard deviation (px) of the reprojection of the sample-volume points, from
+            the fit's covariance (residual variance x (J^T J)^-1); nan without a fit.
         times_ms: wall time of "segment", "match" and "optimise", ms.
         matches: (M, 2) int pairs (candidate index, sphere index) of the final fit.
         centres: (N, 2) the candidates' sub-pixel centres (col, row).
@@ -128,6 +133,7 @@ class CalibrationResult:
     rejected: int
     matched: int
     rms_px: float
+    predicted_px: float = float("nan")
     times_ms: dict = field(default_factory=dict)
     matches: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), int))
     centres: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
@@ -144,11 +150,15 @@ class HelixCalibrator:
         helix_m: (n, 3) sphere centres in the cylinder frame, m.
         sphere_radius_m: radius of the spheres, m.
         settings: the ``calibration`` config section.
+        volume_points_m: (k, 3) points of the sample volume (cylinder frame, m) at which the
+            fit's predicted error is evaluated (default: the cylinder frame's origin).
     """
 
     def __init__(self, geometry: ConeBeamGeometry, helix_m: np.ndarray, sphere_radius_m: float,
-                 settings: CalibrationConfig):
+                 settings: CalibrationConfig, volume_points_m: Optional[np.ndarray] = None):
         self.geometry = geometry
+        self.volume = (np.zeros((1, 3)) if volume_points_m is None
+                       else np.asarray(volume_points_m, dtype=float).reshape(-1, 3))
         self.p = np.asarray(geometry.projection_matrix(), dtype=float)
         self.helix = np.asarray(helix_m, dtype=float)
         self.settings = settings
@@ -168,7 +178,7 @@ class HelixCalibrator:
     @classmethod
     def from_scenario(cls, scenario: Scenario, geometry: ConeBeamGeometry) -> "HelixCalibrator":
         return cls(geometry, helix_points(scenario.holder), scenario.holder.sphere_diameter_m / 2,
-                   scenario.calibration)
+                   scenario.calibration, sample_volume_points(scenario))
 
     # -------------------------------------------------------------- input checks
     def check_image(self, image: np.ndarray) -> np.ndarray:
@@ -307,8 +317,41 @@ class HelixCalibrator:
             f = np.sqrt(np.where(n2 > 1e-24, rho / np.maximum(n2, 1e-24), 1.0))
             return (e * f[:, None]).ravel()
 
-        sol = least_squares(residuals, x0, method="lm", x_scale=np.array([1e-3] * 3 + [1e-3] * 3))
-        return sol.x
+        return least_squares(residuals, x0, method="lm", x_scale=np.array([1e-3] * 3 + [1e-3] * 3))
+
+    def _predicted_error(self, reported: np.ndarray, x: np.ndarray, pivot: np.ndarray, jac: np.ndarray,
+                         rms: float, matched: int) -> float:
+        """The largest standard deviation (px) of the sample-volume points' reprojection
+        under the fit's covariance s^2 (J^T J)^-1, s^2 the residual variance per coordinate
+        with 6 degrees of freedom removed."""
+        dof = 2 * matched - 6
+        if dof <= 0 or not np.isfinite(rms):
+            return float("inf")
+        s2 = rms * rms * (2 * matched) / (2 * dof)  # per coordinate
+        try:
+            cov = s2 * np.linalg.inv(jac.T @ jac)
+        except np.linalg.LinAlgError:
+            return float("inf")
+
+        def proj(xx: np.ndarray) -> np.ndarray:
+            return project(self.p, to_lab(corrected_pose(reported, xx, pivot), self.volume)).ravel()
+
+        h = 1e-7
+        base = proj(x)
+        g = np.stack([(proj(x + h * e) - base) / h for e in np.eye(6)], axis=1)  # (2k, 6)
+        var = np.einsum("ij,jk,ik->i", g, cov, g).reshape(-1, 2).sum(axis=1)
+        return float(np.sqrt(np.max(var)))
+
+    def _separated(self, pairs: np.ndarray, expected: np.ndarray) -> np.ndarray:
+        """The pairs whose sphere projects at least ``min_separation_px`` from every other
+        sphere: where shadows overlap, a centroid is pulled towards the neighbour (the
+        edge-on views of the paper), so such spheres are not used."""
+        if len(pairs) == 0:
+            return pairs
+        d = np.linalg.norm(expected[:, None, :] - expected[None, :, :], axis=2)
+        np.fill_diagonal(d, np.inf)
+        alone = d.min(axis=1) >= self.settings.min_separation_px
+        return pairs[alone[pairs[:, 1]]]
 
     def _too_few(self, matched: int, expected: np.ndarray) -> str:
         """The reason for a failure with fewer than ``min_spheres`` matches."""
@@ -335,11 +378,11 @@ class HelixCalibrator:
         t1 = time.perf_counter()
         centres = cand.centres
         if s.reject_false_positives:
-            first = self.match(centres, expected0, s.match_threshold_px)
+            first = self._separated(self.match(centres, expected0, s.match_threshold_px), expected0)
             d = np.linalg.norm(centres[:, None, :] - expected0[None, :, :], axis=2) if len(centres) else None
             rejected = int(np.sum(d.min(axis=1) > s.match_threshold_px)) if d is not None else 0
         else:
-            first = self.match(centres, expected0, None)
+            first = self._separated(self.match(centres, expected0, None), expected0)
             rejected = 0
         t2 = time.perf_counter()
         pivot = to_lab(reported, self._helix_centre_local[None])[0]
@@ -349,14 +392,17 @@ class HelixCalibrator:
         if len(pairs) < max(s.min_spheres, 4):
             times["optimise"] = 0.0
             return CalibrationResult(False, self._too_few(len(pairs), expected0), reported, reported,
-                                     len(centres), rejected, len(pairs), float("nan"), times, pairs, centres)
-        x = self._fit(reported, x, pivot, centres[pairs[:, 0]], self.helix[pairs[:, 1]])
+                                     len(centres), rejected, len(pairs), float("nan"), float("nan"), times, pairs,
+                                     centres)
+        sol = self._fit(reported, x, pivot, centres[pairs[:, 0]], self.helix[pairs[:, 1]])
+        x = sol.x
         for gate in s.gates_px:  # re-match with the refined pose under shrinking gates, refit
-            pairs = self.match(centres, self.expected(corrected_pose(reported, x, pivot)),
-                               gate if s.reject_false_positives else None)
+            now = self.expected(corrected_pose(reported, x, pivot))
+            pairs = self._separated(self.match(centres, now, gate if s.reject_false_positives else None), now)
             if len(pairs) < 4:
                 break
-            x = self._fit(reported, x, pivot, centres[pairs[:, 0]], self.helix[pairs[:, 1]])
+            sol = self._fit(reported, x, pivot, centres[pairs[:, 0]], self.helix[pairs[:, 1]])
+            x = sol.x
         t3 = time.perf_counter()
         times["optimise"] = (t3 - t2) * 1e3
         pose = corrected_pose(reported, x, pivot)
@@ -365,6 +411,7 @@ class HelixCalibrator:
             rms = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
         else:
             rms = float("nan")
+        predicted = self._predicted_error(reported, x, pivot, sol.jac, rms, len(pairs))
         shift = float(np.linalg.norm(pose[:3, 3] - reported[:3, 3]))
         angle = float(np.linalg.norm(x[:3]))
         reason = ""
@@ -372,11 +419,14 @@ class HelixCalibrator:
             reason = self._too_few(len(pairs), expected0)
         elif not rms <= s.max_rms_px:
             reason = f"RMS residual {rms:.3f} px above calibration.max_rms_px = {s.max_rms_px}"
+        elif not predicted <= s.max_predicted_px:
+            reason = (f"predicted reprojection error {predicted:.3f} px above calibration.max_predicted_px = "
+                      f"{s.max_predicted_px} (spheres too few, too noisy or badly spread)")
         elif shift > s.max_correction_m or angle > s.max_correction_rad:
             reason = (f"correction {shift * 1e3:.2f} mm / {math.degrees(angle):.3f} deg beyond "
                       f"calibration.max_correction_m / max_correction_rad")
         return CalibrationResult(not reason, reason, pose, reported, len(centres), rejected, len(pairs), rms,
-                                 times, pairs, centres)
+                                 predicted, times, pairs, centres)
 
 
 # ---------------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ import json
 import multiprocessing
 import os
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator, Optional
@@ -128,6 +129,7 @@ def _init_worker(scenario: Scenario, geometry, parent: int) -> None:
 def result_fields(result) -> dict:
     """The journal fields of a ``CalibrationResult``."""
     return {"ok": bool(result.ok), "reason": result.reason, "pose": result.pose, "rms_px": result.rms_px,
+            "predicted_px": result.predicted_px,
             "detected": result.detected, "rejected": result.rejected, "matched": result.matched,
             "times_ms": result.times_ms}
 
@@ -142,7 +144,7 @@ def _calibrate_file(path: str, reported_pose: np.ndarray, calibrator=None) -> di
         return result_fields(cal.calibrate(image, reported_pose))
     except (ImageError, OSError, ValueError) as exc:
         return {"ok": False, "reason": f"bad image {Path(path).name}: {exc}", "pose": np.asarray(reported_pose),
-                "rms_px": float("nan"), "detected": 0, "rejected": 0, "matched": 0, "times_ms": {}}
+                "rms_px": float("nan"), "predicted_px": float("nan"), "detected": 0, "rejected": 0, "matched": 0, "times_ms": {}}
 
 
 # ---------------------------------------------------------------------------------------
@@ -157,32 +159,51 @@ class CalibrationPool:
         run_dir: the run directory (image names are relative to it).
     """
 
-    def __init__(self, scenario: Scenario, geometry, run_dir: Path):
+    def __init__(self, scenario: Scenario, geometry, run_dir: Path, log: Callable[[str], None] = print):
         self.run_dir = Path(run_dir)
         self.workers = int(scenario.calibration.workers)
-        self._pending: dict[int, Future] = {}
+        self.log = log
+        self._scenario, self._geometry = scenario, geometry
+        self._pending: dict[int, tuple[Future, str, np.ndarray]] = {}
         self._done: list[tuple[int, dict]] = []
+        self._pool: Optional[ProcessPoolExecutor] = None
+        self._calibrator = None
         if self.workers > 0:
             # spawn, not fork: the main process holds a pybullet client and threads
             ctx = multiprocessing.get_context("spawn")
-            self._pool: Optional[ProcessPoolExecutor] = ProcessPoolExecutor(
-                self.workers, mp_context=ctx, initializer=_init_worker,
-                initargs=(scenario, geometry, os.getpid()))
-            self._calibrator = None
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
+                                             initargs=(scenario, geometry, os.getpid()))
         else:
-            from hil.calibration import HelixCalibrator
+            self._in_line()
 
-            self._pool = None
-            self._calibrator = HelixCalibrator.from_scenario(scenario, geometry)
+    def _in_line(self) -> None:
+        from hil.calibration import HelixCalibrator
+
+        self._calibrator = HelixCalibrator.from_scenario(self._scenario, self._geometry)
+
+    def _pool_broke(self, exc: BaseException) -> None:
+        """The worker pool died (a worker killed, out of memory, ...): go on in the main
+        process, redoing what was pending; the run and the journal lose nothing."""
+        self.log(f"  calibration workers failed ({type(exc).__name__}: {exc}); calibrating in the main process")
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+        self._in_line()
+        pending, self._pending = self._pending, {}
+        for idx, (_, path, pose) in sorted(pending.items()):
+            self._done.append((idx, _calibrate_file(path, pose, self._calibrator)))
 
     def submit(self, index: int, image_name: str, reported_pose: np.ndarray) -> None:
         """Queue exposure ``index`` (its TIFF ``image_name``) for calibration."""
         path = str(self.run_dir / image_name)
         pose = np.asarray(reported_pose, dtype=float)
-        if self._pool is None:
-            self._done.append((int(index), _calibrate_file(path, pose, self._calibrator)))
-        else:
-            self._pending[int(index)] = self._pool.submit(_calibrate_file, path, pose)
+        if self._pool is not None:
+            try:
+                self._pending[int(index)] = (self._pool.submit(_calibrate_file, path, pose), path, pose)
+                return
+            except BrokenProcessPool as exc:
+                self._pool_broke(exc)
+        self._done.append((int(index), _calibrate_file(path, pose, self._calibrator)))
 
     @property
     def pending(self) -> int:
@@ -195,16 +216,21 @@ class CalibrationPool:
             from concurrent.futures import FIRST_COMPLETED
             from concurrent.futures import wait as wait_futures
 
-            wait_futures(list(self._pending.values()), return_when=FIRST_COMPLETED)
-        for idx, fut in list(self._pending.items()):
-            if fut.done():
-                del self._pending[idx]
-                try:
-                    self._done.append((idx, fut.result()))
-                except Exception as exc:  # a crashed worker: record, do not lose the run
-                    self._done.append((idx, {"ok": False, "reason": f"calibration worker failed: "
-                                             f"{type(exc).__name__}: {exc}", "pose": None, "rms_px": float("nan"),
-                                             "detected": 0, "rejected": 0, "matched": 0, "times_ms": {}}))
+            wait_futures([f for f, _, _ in self._pending.values()], return_when=FIRST_COMPLETED)
+        for idx, (fut, _, _) in sorted(self._pending.items()):
+            if idx not in self._pending or not fut.done():
+                continue
+            try:
+                res = fut.result()
+            except BrokenProcessPool as exc:
+                self._pool_broke(exc)  # redoes this one and the rest in line
+                break
+            except Exception as exc:  # a bug in a worker: a failed calibration, not a lost run
+                res = {"ok": False, "reason": f"calibration worker failed: {type(exc).__name__}: {exc}",
+                       "pose": self._pending[idx][2], "rms_px": float("nan"), "predicted_px": float("nan"),
+                       "detected": 0, "rejected": 0, "matched": 0, "times_ms": {}}
+            del self._pending[idx]
+            self._done.append((idx, res))
         out, self._done = self._done, []
         return out
 
@@ -235,7 +261,7 @@ def imaging(scenario: Scenario, arm, run_dir: Path,
             g = detector.geometry
             save_geometry(run_dir, g)
             if scenario.calibration.enabled:
-                pool = CalibrationPool(scenario, g, run_dir)
+                pool = CalibrationPool(scenario, g, run_dir, log)
             how = ("off" if pool is None else
                    f"in {pool.workers} worker process(es)" if pool.workers else "in the main process")
             log(f"X-ray detector: {scenario.detector.backend}, {g.cols} x {g.rows} px (binning "

@@ -7,7 +7,7 @@ moved along its axis to the sample centre (``holder_frames(...)['sample_centre']
 sample's reconstruction is centred on the origin; millimetres.
 
 * ``views.csv``: every exposure, one row: exposure, image, waypoint, homing, use,
-  calibrated, reason, detected, rejected, matched, rms_px, and the 3x4 projection matrix
+  calibrated, reason, detected, rejected, matched, rms_px, predicted_px, and the 3x4 projection matrix
   (p00..p23, row-major; object mm -> homogeneous (col, row) pixels; empty if not calibrated).
 * ``usable.txt``: the image names of the views fit for reconstruction, one a line; the rows
   of the next three files follow this order.
@@ -94,7 +94,7 @@ def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geome
     usable, mats, vecs, views = usable_exposures(records), [], [], []
     usable_ids = {int(r["exposure"]) for r in usable}
     header = ["exposure", "image", "waypoint", "homing", "use", "calibrated", "reason", "detected", "rejected",
-              "matched", "rms_px"] + [f"p{i}{j}" for i in range(3) for j in range(4)]
+              "matched", "rms_px", "predicted_px"] + [f"p{i}{j}" for i in range(3) for j in range(4)]
     rows = [header]
     for r in image_exposures(records):
         c = cal.get(int(r["exposure"]))
@@ -110,7 +110,8 @@ def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geome
         rows.append([r["exposure"], r["image"], r["waypoint"], int(bool(r.get("homing"))), int(bool(r.get("use"))),
                      int(ok), "" if c is None else ("" if ok else c["reason"]),
                      "" if c is None else c["detected"], "" if c is None else c["rejected"],
-                     "" if c is None else c["matched"], "" if c is None else f"{c['rms_px']:.4f}"]
+                     "" if c is None else c["matched"], "" if c is None else f"{c['rms_px']:.4f}",
+                     "" if c is None else f"{c.get('predicted_px', float('nan')):.4f}"]
                     + ([f"{v:.10g}" for v in p.ravel()] if p is not None else [""] * 12))
     with open(out / "views.csv", "w", newline="") as f:
         csv.writer(f).writerows(rows)
@@ -146,7 +147,9 @@ def calibration_text(scenario: Scenario, records: list[dict], geometry) -> str:
         lines.append(f"  per image (median): {med('detected'):.0f} circle candidates, {med('rejected'):.0f} rejected "
                      f"as false positives, {med('matched'):.0f} spheres matched")
         if ok:
-            lines.append(f"  RMS residual of the calibrated: median {np.median([c['rms_px'] for _, c in ok]):.3f} px")
+            pred = [c.get("predicted_px", np.nan) for _, c in ok]
+            lines.append(f"  RMS residual of the calibrated: median {np.median([c['rms_px'] for _, c in ok]):.3f} px; "
+                         f"their predicted reprojection error of the sample volume: median {np.nanmedian(pred):.3f} px")
         ms = [sum(c["times_ms"].values()) for _, c in done if c["times_ms"]]
         if ms:
             lines.append(f"  time per image: median {np.median(ms):.1f} ms (segment + match + optimise, one core)")

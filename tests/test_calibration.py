@@ -339,3 +339,58 @@ def test_screw_heads_are_candidates_and_rejected(calibrator):
     used = set(res.matches[:, 0])
     near = [k for k in range(len(res.centres)) if np.linalg.norm(res.centres[k] - heads, axis=1).min() < 3.0]
     assert not used & set(near)  # and not used in the fit
+
+
+def test_edge_on_views_fail_and_near_edge_on_ones_are_never_silently_wrong(calibrator):
+    """With the tube's axis along the beam the two turns of the helix overlap in the image:
+    such views must fail and say why; views close to that either calibrate accurately or
+    fail, never calibrate with a wrong pose."""
+    rng = np.random.default_rng(0)
+    p, pts = calibrator.geometry.projection_matrix(), sample_volume_points(SC)
+    outcomes = []
+    for tilt in (90.0, 87.0, 84.0, 80.0, 75.0):
+        for k in range(4):
+            roll = rng.uniform(0.0, 360.0)
+            true = (transform((0, 0, 0), (0.0, math.radians(-tilt), 0.0))
+                    @ transform((0, 0, 0), (0.0, 0.0, math.radians(roll))) @ transform((0.0, 0.0, -CENTRE_Z)))
+            rep = transform(tuple(rng.normal(0, 0.001, 3)), tuple(rng.normal(0, 0.002, 3))) @ true
+            img = SimDetector(SC, lambda: true, seed=k).expose(0.0, rep, 1.0).image
+            res = calibrator.calibrate(img, rep)
+            err = reprojection_error_px(p, res.pose, true, pts).max()
+            outcomes.append((tilt, res.ok, err, res.reason))
+            if tilt == 90.0:
+                assert not res.ok and "overlapping" in res.reason, res.reason
+            if res.ok:
+                assert err < 0.3, (tilt, err, res.predicted_px)
+            else:
+                assert res.reason
+    assert sum(ok for t, ok, _, _ in outcomes if t == 75.0) == 4  # 15 deg off edge-on is fine
+
+
+def test_pool_survives_a_killed_worker(tmp_path):
+    import os
+    import signal
+
+    from hil.projections import CalibrationPool
+
+    g = ConeBeamGeometry.from_lab(SC.lab, 4)
+    poses = [_tilted(40.0 + 5 * k, 10.0 * k) for k in range(6)]
+    names = [write_projection(tmp_path, k, SimDetector(SC, lambda p=p: p, seed=k).expose(0.0, p, 1.0).image, {})
+             for k, p in enumerate(poses)]
+    log: list[str] = []
+    with CalibrationPool(SC, g, tmp_path, log.append) as pool:
+        pool.submit(0, names[0], poses[0])
+        got = dict(pool.finished(wait=True))
+        while pool.pending:
+            got.update(pool.finished(wait=True))
+        for pid in list(pool._pool._processes):  # a worker dies (OOM killer, a crash)
+            os.kill(pid, signal.SIGKILL)
+            break
+        for k in range(1, 6):
+            pool.submit(k, names[k], poses[k])
+        while pool.pending:
+            got.update(pool.finished(wait=True))
+        got.update(pool.finished())
+    assert sorted(got) == list(range(6))
+    assert all(r["ok"] for r in got.values()), [r["reason"] for r in got.values()]
+    assert any("calibrating in the main process" in line for line in log)
