@@ -47,7 +47,8 @@ import scipy
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drivers.config import load_scenario  # noqa: E402
-from hil.calibration import HelixCalibrator, pose_error, reprojection_error_px, sample_volume_points  # noqa: E402
+from hil.calibration import (HelixCalibrator, failure_kind, pose_error, reprojection_error_px,  # noqa: E402
+                             sample_volume_points)
 from hil.ik import ArmKinematics  # noqa: E402
 from hil.planner import plan_acquisition  # noqa: E402
 from hil.progress import Progress  # noqa: E402
@@ -113,10 +114,7 @@ def reasons(results) -> str:
     out: dict[str, int] = {}
     for r in results:
         if not r.ok:
-            key = r.reason.split(" (")[0]
-            key = "fewer matched spheres than min_spheres" if "min_spheres" in key else key
-            key = "RMS residual above max_rms_px" if "max_rms_px" in key else key
-            key = "correction beyond max_correction" if "max_correction" in key else key
+            key = failure_kind(r.reason)
             out[key] = out.get(key, 0) + 1
     return ", ".join(f"{n} x {k}" for k, n in sorted(out.items(), key=lambda kv: -kv[1])) or "none"
 

@@ -110,6 +110,8 @@ class DriverConfig:
     arm: str = _f("sim", "", "arm driver by name: sim (in-process emulated box) or franka (pylibfranka)",
                   choices=None)
     host: str = _f("127.0.0.1", "", "controller box address (franka driver)")
+    realtime: str = _f("enforce", "", "franka driver: enforce (a real robot: needs a real-time kernel) or ignore "
+                       "(the emulator on a normal kernel)", choices=("enforce", "ignore"))
 
 
 @dataclass(frozen=True)

@@ -429,6 +429,18 @@ class HelixCalibrator:
                                  predicted, times, pairs, centres)
 
 
+def failure_kind(reason: str) -> str:
+    """A failure reason without its numbers, to count failures by kind."""
+    if "min_spheres" in reason:
+        return reason.split(": ", 1)[-1].split(" (")[0]
+    for key, text in (("max_rms_px", "RMS residual above calibration.max_rms_px"),
+                      ("max_predicted_px", "predicted reprojection error above calibration.max_predicted_px"),
+                      ("max_correction", "correction beyond calibration.max_correction_m / max_correction_rad")):
+        if key in reason:
+            return text
+    return reason.split(":")[0] if reason.startswith(("bad image", "calibration worker")) else reason
+
+
 # ---------------------------------------------------------------------------------------
 # evaluation against a known truth (simulation, tests, benchmarks)
 

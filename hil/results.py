@@ -129,7 +129,8 @@ def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geome
 def calibration_text(scenario: Scenario, records: list[dict], geometry) -> str:
     """Calibration statistics of the run's images: counts, reasons of failures, segmentation
     and fit numbers, times; and, where the simulator recorded the truth, the accuracy."""
-    from hil.calibration import HelixCalibrator, pose_error, reprojection_error_px, sample_volume_points
+    from hil.calibration import (HelixCalibrator, failure_kind, pose_error, reprojection_error_px,
+                                 sample_volume_points)
 
     cal = calibrations(records)
     exps = image_exposures(records)
@@ -156,7 +157,7 @@ def calibration_text(scenario: Scenario, records: list[dict], geometry) -> str:
         reasons: dict[str, int] = {}
         for _, c in done:
             if not c["ok"]:
-                key = (c["reason"].split(": ", 1)[-1] if "min_spheres" in c["reason"] else c["reason"]).split(" (")[0]
+                key = failure_kind(c["reason"])
                 key = "RMS residual above calibration.max_rms_px" if "max_rms_px" in key else key
                 reasons[key] = reasons.get(key, 0) + 1
         for k, n in sorted(reasons.items(), key=lambda kv: -kv[1]):
