@@ -34,7 +34,6 @@ os.environ["MKL_NUM_THREADS"] = "1"
 
 import argparse
 import dataclasses
-import platform
 import statistics
 import sys
 import time
@@ -46,6 +45,7 @@ import scipy
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from machine import describe  # noqa: E402  (benchmarks/machine.py)
 from drivers.config import load_scenario  # noqa: E402
 from hil.calibration import (HelixCalibrator, failure_kind, pose_error, reprojection_error_px,  # noqa: E402
                              sample_volume_points)
@@ -64,17 +64,8 @@ def log(msg: str) -> None:
 
 
 def machine(pinned) -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (f"{model}; {os.cpu_count()} logical CPUs, timing pinned to {pinned}; Python "
-            f"{platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, opencv "
-            f"{cv2.__version__} ({cv2.getNumThreads()} thread); {platform.system()} {platform.release()}")
+    return describe(f"timing pinned to {pinned}", f"numpy {np.__version__}, scipy {scipy.__version__}, opencv "
+                    f"{cv2.__version__} ({cv2.getNumThreads()} thread)")
 
 
 def render_views(scenario, indices, q) -> tuple[SimDetector, list]:

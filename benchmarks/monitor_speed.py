@@ -39,7 +39,6 @@ os.environ["MKL_NUM_THREADS"] = "1"
 
 import argparse
 import dataclasses
-import platform
 import sys
 from pathlib import Path
 
@@ -50,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import open3d as o3d  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
+from machine import describe  # noqa: E402  (benchmarks/machine.py)
 from drivers.config import Scenario  # noqa: E402
 from drivers.sim_depth_camera import render_true_depth  # noqa: E402
 from drivers.depth_camera import DepthFrame, Intrinsics, camera_pose_look_at  # noqa: E402
@@ -137,17 +137,7 @@ def run(monitor: CollisionMonitor, frames, traj: np.ndarray, case: str, n: int, 
 
 
 def machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (f"{model}; {os.cpu_count()} logical CPUs, pinned to {sorted(os.sched_getaffinity(0))}; "
-            f"Python {platform.python_version()}, numpy {np.__version__}, open3d {o3d.__version__}; "
-            f"{platform.system()} {platform.release()}")
+    return describe(f"pinned to {sorted(os.sched_getaffinity(0))}", f"numpy {np.__version__}, open3d {o3d.__version__}")
 
 
 def measured_stop_latency(runs: int = 5) -> list[float]:

@@ -94,10 +94,12 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Sequence
 from xml.etree import ElementTree
 
 import numpy as np
+
+from drivers.detector import ConeBeamGeometry
 
 #: Metres to millimetres.
 MM_PER_M = 1000.0
@@ -120,17 +122,6 @@ RTK_PARAMETER_NAMES = ("SourceToIsocenterDistance", "SourceOffsetX", "SourceOffs
 RTK_XML_VERSION = 3
 
 
-class DetectorGeometry(Protocol):
-    """What is read from a geometry (``sim.xray.ConeBeamGeometry`` fits): lab frame, m."""
-
-    source_m: np.ndarray
-    detector_centre_m: np.ndarray
-    u_m: np.ndarray
-    v_m: np.ndarray
-    cols: int
-    rows: int
-
-
 # ---------------------------------------------------------------------------------------
 # object-frame vectors and the pixel projection matrix
 
@@ -147,7 +138,7 @@ def _rigid(lab_from_obj) -> tuple[np.ndarray, np.ndarray]:
     return r, m[:3, 3]
 
 
-def view_vectors(geometry: DetectorGeometry, lab_from_obj) -> dict[str, np.ndarray]:
+def view_vectors(geometry: ConeBeamGeometry, lab_from_obj) -> dict[str, np.ndarray]:
     """Source, detector centre and the column/row steps of one view in the object frame, mm.
 
     Returns ``{"source_mm", "detector_centre_mm", "u_mm", "v_mm"}``, each (3,): the two points
@@ -165,7 +156,7 @@ def view_vectors(geometry: DetectorGeometry, lab_from_obj) -> dict[str, np.ndarr
     }
 
 
-def projection_matrix(geometry: DetectorGeometry, lab_from_obj) -> np.ndarray:
+def projection_matrix(geometry: ConeBeamGeometry, lab_from_obj) -> np.ndarray:
     """(3, 4) P with P @ (x, y, z, 1) = w (col, row, 1) for object points in mm.
 
     (col, row) are our pixel indices (pixel centres at integers, see the module docstring).
@@ -192,7 +183,7 @@ def project(matrix: np.ndarray, points_mm) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 # ASTRA
 
-def astra_cone_vec(geometry: DetectorGeometry, lab_from_obj) -> np.ndarray:
+def astra_cone_vec(geometry: ConeBeamGeometry, lab_from_obj) -> np.ndarray:
     """(12,) ASTRA ``cone_vec`` row (src, d, u, v) of one view, object frame, mm.
 
     src = source, d = detector centre, u = one column step (ASTRA's pixel (0,0) -> (0,1)),
@@ -203,7 +194,7 @@ def astra_cone_vec(geometry: DetectorGeometry, lab_from_obj) -> np.ndarray:
     return np.concatenate([vv["source_mm"], vv["detector_centre_mm"], vv["u_mm"], vv["v_mm"]])
 
 
-def astra_cone_vecs(views: Sequence[tuple[DetectorGeometry, np.ndarray]]) -> np.ndarray:
+def astra_cone_vecs(views: Sequence[tuple[ConeBeamGeometry, np.ndarray]]) -> np.ndarray:
     """(N, 12) ``cone_vec`` vectors of N views (geometry, lab_from_obj), in view order."""
     return np.array([astra_cone_vec(g, m) for g, m in views]).reshape(-1, 12)
 
@@ -270,7 +261,7 @@ def _wrap_deg(a_rad: float) -> float:
     return 0.0 if d >= 360.0 else d
 
 
-def rtk_parameters(geometry: DetectorGeometry, lab_from_obj) -> dict[str, float]:
+def rtk_parameters(geometry: ConeBeamGeometry, lab_from_obj) -> dict[str, float]:
     """RTK ``ThreeDCircularProjectionGeometry`` parameters of one view.
 
     Keys ``RTK_PARAMETER_NAMES``: SourceToIsocenterDistance, SourceOffsetX/Y,
@@ -317,7 +308,7 @@ def rtk_matrix(params: dict[str, float]) -> np.ndarray:
     return shift2d @ magnify @ shift3d @ rot
 
 
-def rtk_projection_image_info(geometry: DetectorGeometry) -> dict:
+def rtk_projection_image_info(geometry: ConeBeamGeometry) -> dict:
     """How to lay out the projection stack for RTK so that its geometry matches our pixels.
 
     Returns ``size`` (cols, rows) (ITK order), ``spacing_mm`` (|u|, |v|, 1), ``origin_mm``
@@ -346,7 +337,7 @@ def rtk_projection_stack(images) -> np.ndarray:
     return np.ascontiguousarray(a[:, ::-1, :])
 
 
-def rtk_physical_from_pixel(geometry: DetectorGeometry, col_row) -> np.ndarray:
+def rtk_physical_from_pixel(geometry: ConeBeamGeometry, col_row) -> np.ndarray:
     """(N, 2) RTK projection coordinates (u, v) mm of our pixel coordinates (col, row)."""
     cr = np.atleast_2d(np.asarray(col_row, dtype=float))
     pu = MM_PER_M * float(np.linalg.norm(geometry.u_m))
@@ -355,7 +346,7 @@ def rtk_physical_from_pixel(geometry: DetectorGeometry, col_row) -> np.ndarray:
                      (0.5 * (geometry.rows - 1) - cr[:, 1]) * pv], axis=1)
 
 
-def rtk_pixel_from_physical(geometry: DetectorGeometry, uv_mm) -> np.ndarray:
+def rtk_pixel_from_physical(geometry: ConeBeamGeometry, uv_mm) -> np.ndarray:
     """(N, 2) our pixel coordinates (col, row) of RTK projection coordinates (u, v) mm."""
     uv = np.atleast_2d(np.asarray(uv_mm, dtype=float))
     pu = MM_PER_M * float(np.linalg.norm(geometry.u_m))
@@ -364,7 +355,7 @@ def rtk_pixel_from_physical(geometry: DetectorGeometry, uv_mm) -> np.ndarray:
                      0.5 * (geometry.rows - 1) - uv[:, 1] / pv], axis=1)
 
 
-def rtk_pixel_matrix(geometry: DetectorGeometry) -> np.ndarray:
+def rtk_pixel_matrix(geometry: ConeBeamGeometry) -> np.ndarray:
     """(3, 3) K with K @ (u, v, 1) = (col, row, 1): RTK projection mm -> our pixels, so that
     ``K @ rtk_matrix(p)`` is proportional to ``projection_matrix``."""
     pu = MM_PER_M * float(np.linalg.norm(geometry.u_m))
@@ -379,7 +370,7 @@ def _fmt(x: float) -> str:
 
 
 def write_rtk_geometry(path: str | os.PathLike,
-                       views: Sequence[tuple[DetectorGeometry, np.ndarray]]) -> Path:
+                       views: Sequence[tuple[ConeBeamGeometry, np.ndarray]]) -> Path:
     """Write RTK's geometry XML (``rtk.ThreeDCircularProjectionGeometryXMLFileReader``,
     version 3) for the views (geometry, lab_from_obj) in order: one ``<Projection>`` per
     view with all nine parameters (mm, degrees) and the ``<Matrix>`` RTK computes from them
