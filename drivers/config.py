@@ -309,6 +309,23 @@ class MonitorConfig:
 
 
 @dataclass(frozen=True)
+class EmulatorConfig:
+    host: str = _f("127.0.0.1", "", "FCI emulator: address to bind (loopback by default; libfranka always uses TCP "
+                   "port 1337, so a second emulator on one machine takes another 127.0.0.N)")
+    port: int = _f(1337, "", "FCI emulator: TCP command port (the client always connects to 1337)", 1, 65535)
+    fault_port: int = _f(1338, "", "FCI emulator: UDP fault-injection side channel on loopback (0: any free port, "
+                         "-1: off)", -1, 65535)
+    command_window_s: float = _f(0.0009, "s", "FCI emulator ASSUMPTION: how long after a state the client's answer "
+                                 "counts for the next tick (a tick waits for a late command up to then)",
+                                 0.0, 0.01)
+    max_command_lag: int = _f(0, "ticks", "FCI emulator ASSUMPTION: an answer to a state this many ids older than "
+                              "the latest still counts as received", 0, 100)
+    busy_grace_s: float = _f(1.0, "s", "FCI emulator: how long a second client waits for the first to leave "
+                             "before it is refused", 0.0, 60.0)
+    lab: bool = _f(True, "", "FCI emulator: run the pybullet lab (contact reflexes, obstacle faults)")
+
+
+@dataclass(frozen=True)
 class DetectorConfig:
     backend: str = _f("sim", "", "X-ray detector: sim (simulated flat panel at the true holder pose) or none "
                       "(no images)", choices=("sim", "none"))
@@ -373,6 +390,7 @@ class Scenario:
     run: RunConfig = field(default_factory=RunConfig)
     cameras: CamerasConfig = field(default_factory=CamerasConfig)
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
+    emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 

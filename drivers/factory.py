@@ -15,8 +15,8 @@ def make_arm(scenario: Scenario, **kwargs) -> ArmDriver:
         from drivers.sim_arm import SimArmDriver
         return SimArmDriver(scenario, **kwargs)
     if name == "franka":
-        raise ConfigurationError(
-            "driver.arm = 'franka': the pylibfranka driver is not part of this build yet; use 'sim'")
+        from drivers.franka_arm import FrankaArmDriver
+        return FrankaArmDriver(scenario, **kwargs)
     raise ConfigurationError(f"driver.arm = {name!r}: unknown arm driver, allowed: {', '.join(ARM_DRIVERS)}")
 
 
@@ -96,11 +96,16 @@ def make_cameras(scenario: Scenario, arm=None) -> list[DepthCamera]:
 # ---------------------------------------------------------------------------------------
 # the X-ray detector
 
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
 def make_detector(scenario: Scenario, arm=None):
     """The X-ray detector of ``scenario.detector`` or None ("none").
 
     "sim": ``sim.sim_detector.SimDetector`` imaging the holder at the sim arm's TRUE pose
-    (``arm.true_cylinder_pose``), so ``arm`` must be the ``SimArmDriver``.
+    (``arm.true_cylinder_pose``): ``arm`` is the ``SimArmDriver``, or the franka driver
+    connected to the FCI emulator on loopback (the truth is then the same seeded arm model
+    at the joints the emulated box reports).
 
     Raises:
         ConfigurationError: unknown backend, or "sim" without a sim arm.
@@ -111,9 +116,20 @@ def make_detector(scenario: Scenario, arm=None):
     if cfg.backend == "sim":
         truth = getattr(arm, "true_cylinder_pose", None)
         if not callable(truth):
-            raise ConfigurationError(
-                f"detector.backend = 'sim' images the sim arm's holder: it needs driver.arm = 'sim' (got "
-                f"{type(arm).__name__}); with a real arm use a real detector backend or 'none'")
+            if scenario.driver.arm == "franka" and scenario.driver.host in LOOPBACK and arm is not None:
+                # the FCI emulator on this machine runs the same simulated arm (same scenario
+                # and seed): its true kinematics at the joints the box reports
+                from sim.arm_accuracy import ArmErrorModel
+
+                model = ArmErrorModel.from_scenario(scenario)
+
+                def truth():
+                    return model.true_cylinder_pose(arm.read_state().q)
+            else:
+                raise ConfigurationError(
+                    f"detector.backend = 'sim' images the simulated arm's holder: it needs driver.arm = 'sim', or "
+                    f"'franka' against the emulator on this machine (driver.host = {scenario.driver.host!r} is not "
+                    f"loopback); with a real arm set detector.backend = 'none'")
         from sim.sim_detector import SimDetector
         return SimDetector(scenario, truth, binning=cfg.binning, photons=cfg.photons,
                            gain_amplitude=cfg.gain_amplitude, noise=cfg.noise)

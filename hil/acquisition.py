@@ -326,7 +326,8 @@ class Acquisition:
                     wp = order[k]
                     piece = plan.pieces[k]
                     q_now = self.arm.read_state().q
-                    if (on_plan and prev_k == k - 1) or (k == 0 and np.allclose(q_now, plan.start_q, atol=1e-9)):
+                    # (1e-5 rad: the FCI state carries float32 joint positions)
+                    if (on_plan and prev_k == k - 1) or (k == 0 and np.allclose(q_now, plan.start_q, atol=1e-5)):
                         path = piece.waypoints
                     else:  # after a recovery or on resume: plan into the original plan
                         path = None

@@ -9,6 +9,7 @@
         the paper's reachability table: straight/curved x circular/spherical, plus the
         two theoretical variants (planning only)
     hil demo [--config FILE] [--set ...]                   the timed multi-segment demo motion
+    hil emulator [--config FILE] [--set ...] [--host ADDR] the FCI emulator (for driver.arm = franka)
     hil config check|show|keys [--config FILE] [--set ...] validate, print, list keys
 
 Exit codes: 0 success, 1 the arm or the run failed, 2 bad input (config, arguments).
@@ -56,6 +57,11 @@ def _parser() -> argparse.ArgumentParser:
     rb.add_argument("--out", type=Path, default=Path("reachability"), help="output directory")
     rb.add_argument("--plan-only", action="store_true", help="plan, do not execute")
     scenario_args(sub.add_parser("demo", help="the timed multi-segment demo motion"))
+    em = sub.add_parser("emulator", help="serve the emulated controller box over FCI (for driver.arm = 'franka')")
+    scenario_args(em, gui=False)
+    em.add_argument("--host", default=None, help="address to bind (default: emulator.host, loopback)")
+    em.add_argument("--fault-port", type=int, default=None,
+                    help="UDP fault-injection port on loopback (default: emulator.fault_port)")
     cp = sub.add_parser("config", help="validate or print a scenario, or list every key")
     cp.add_argument("action", choices=("check", "show", "keys"))
     scenario_args(cp, gui=False)
@@ -228,8 +234,27 @@ def _cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_emulator(args: argparse.Namespace) -> int:
+    """Replace this process by the FCI server (``python -m sim.fci_server``): the emulator is
+    the simulator's, not the application's, so hil does not import it."""
+    import os
+
+    scenario = _load(args)  # validate here: bad input gets exit code 2 before anything starts
+    argv = [sys.executable, "-m", "sim.fci_server", "--config", str(args.config)]
+    for o in args.overrides:
+        argv += ["--set", o]
+    if args.host:
+        argv += ["--host", args.host]
+    if args.fault_port is not None:
+        argv += ["--fault-port", str(args.fault_port)]
+    print(f"starting the FCI emulator for scenario {scenario.name!r}", flush=True)
+    os.execv(sys.executable, argv)
+    return 0  # pragma: no cover - execv does not return
+
+
 COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "report": _cmd_report, "reachability": _cmd_reachability,
-            "demo": _cmd_demo, "config": _cmd_config}
+            "demo": _cmd_demo, "config": _cmd_config,
+            "emulator": _cmd_emulator}
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -1,0 +1,242 @@
+"""The arm driver on pylibfranka: a real Panda / FR3 controller box, or our FCI emulator
+(``sim.fci_server``), over the Franka Control Interface. Same interface, same exceptions and
+flags as the in-process sim driver (``drivers.sim_arm``).
+
+``execute`` is libfranka's own pattern: ``start_joint_position_control(JointImpedance)``,
+then a readOnce/writeOnce loop that sends one joint position per 1 ms state. The state's
+time step (``Duration``) says how many 1 ms ticks passed since the last read; the loop
+advances through the trajectory by that many rows, so a late read never stretches the
+motion in time (the box sees a missing command, which it bridges, not a slowed one).
+
+A stop condition that fires, or ``stop()`` from another thread, ends the motion by braking:
+the driver streams a Ruckig profile from the commanded state to rest within the scaled
+limits, then sends motion_finished (so the arm always ends at rest on its own commands).
+
+Units: rad, rad/s, s; frames: the robot base.
+"""
+
+from __future__ import annotations
+
+import gc
+import threading
+import time
+from typing import Optional
+
+import numpy as np
+
+from drivers.base import ArmDriver, ArmState, CollisionBehavior, MotionResult, RobotMode, StopCondition
+from drivers.config import Scenario
+from drivers.errors import (ERROR_NAMES, CommandRejected, CommunicationLost, ConfigurationError, ErrorFlags,
+                            MotionAborted, RecoveryFailed, UserStopped)
+from drivers.robot_model import limits_for
+from drivers.trajectory import JointTrajectory
+
+DT = 0.001
+
+
+def _flags(errors) -> ErrorFlags:
+    """ErrorFlags of a pylibfranka ``Errors`` object (one bool attribute per libfranka name)."""
+    return ErrorFlags(tuple(bool(getattr(errors, n, False)) for n in ERROR_NAMES))
+
+
+def arm_state(s) -> ArmState:
+    """Our ArmState of a pylibfranka ``RobotState``."""
+    return ArmState(time_s=float(s.time.to_sec()), q=np.array(s.q, dtype=float), dq=np.array(s.dq, dtype=float),
+                    q_d=np.array(s.q_d, dtype=float), tau_ext=np.array(s.tau_ext_hat_filtered, dtype=float),
+                    robot_mode=RobotMode(int(s.robot_mode.value)), current_errors=_flags(s.current_errors),
+                    last_motion_errors=_flags(s.last_motion_errors),
+                    control_command_success_rate=float(s.control_command_success_rate))
+
+
+class FrankaArmDriver(ArmDriver):
+    """pylibfranka's ``Robot`` behind the ArmDriver interface.
+
+    Args:
+        scenario: ``driver.host`` (the box's address), ``driver.realtime`` ("enforce": a
+            real-time kernel is required, as for a real robot; "ignore": for the emulator),
+            ``robot.model`` (limits for braking), ``speed_factor``.
+    """
+
+    def __init__(self, scenario: Scenario):
+        try:
+            import pylibfranka as franka
+        except ImportError as exc:  # pragma: no cover - a dependency of the project
+            raise ConfigurationError(f"driver.arm = 'franka' needs pylibfranka: {exc}") from exc
+        self._franka = franka
+        cfg = scenario.driver
+        rt = {"enforce": franka.RealtimeConfig.kEnforce, "ignore": franka.RealtimeConfig.kIgnore}[cfg.realtime]
+        try:
+            self.robot = franka.Robot(cfg.host, rt)
+        except franka.NetworkException as exc:
+            raise CommunicationLost(f"cannot connect to the controller box at {cfg.host}: {exc}") from exc
+        except franka.RealtimeException as exc:
+            raise ConfigurationError(f"driver.realtime = 'enforce' needs a real-time kernel ({exc}); for the "
+                                     f"emulator use driver.realtime = 'ignore'") from exc
+        except franka.FrankaException as exc:
+            raise CommunicationLost(f"controller box at {cfg.host}: {type(exc).__name__}: {exc}") from exc
+        self.host = cfg.host
+        self.limits = limits_for(scenario.robot.model).scaled(max(scenario.speed_factor, 0.1))
+        self._stop = threading.Event()
+        self._moving = threading.Event()
+        self._events: list[str] = []
+
+    # ------------------------------------------------------------------ helpers
+    def _note(self, text: str, t: Optional[float] = None) -> None:
+        stamp = f"[t={t:9.3f} s] " if t is not None else ""
+        self._events.append(stamp + text)
+
+    def _error(self, exc: Exception, cycle: int, last: Optional[ArmState]) -> Exception:
+        """The driver exception for a pylibfranka exception raised during a motion."""
+        f = self._franka
+        try:
+            st = arm_state(self.robot.read_once())
+        except f.FrankaException:
+            st = last
+        msg = str(exc)
+        t = st.time_s if st is not None else float("nan")
+        if isinstance(exc, f.NetworkException):
+            return CommunicationLost(f"lost the controller box at {self.host}: {msg}")
+        errors = (st.last_motion_errors | st.current_errors) if st is not None else ErrorFlags()
+        if st is not None and st.robot_mode == RobotMode.USER_STOPPED:
+            return UserStopped(errors, t, cycle, None, msg)
+        return MotionAborted(errors, t, cycle, None, msg)
+
+    def _brake_profile(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
+        """(n, 7) positions from (q, dq, ddq) to rest with Ruckig (velocity interface)."""
+        from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+        otg = Ruckig(7, DT)
+        inp, out = InputParameter(7), OutputParameter(7)
+        inp.control_interface = ControlInterface.Velocity
+        inp.current_position, inp.current_velocity = list(q), list(dq)
+        inp.current_acceleration = list(np.clip(ddq, -self.limits.ddq_max, self.limits.ddq_max))
+        inp.target_velocity, inp.target_acceleration = [0.0] * 7, [0.0] * 7
+        inp.max_velocity = list(self.limits.dq_max)
+        inp.max_acceleration = list(self.limits.ddq_max)
+        inp.max_jerk = list(self.limits.dddq_max)
+        rows = []
+        res = Result.Working
+        while res == Result.Working and len(rows) < 20000:
+            res = otg.update(inp, out)
+            rows.append(list(out.new_position))
+            out.pass_to_input(inp)
+        return np.array(rows) if rows else q[None, :]
+
+    # ------------------------------------------------------------------ the interface
+    def read_state(self) -> ArmState:
+        """The current state. Between motions the client's socket buffer fills with old
+        states (read_once returns the oldest at once), so this reads until a read had to
+        wait for a new datagram: that one is current."""
+        try:
+            for _ in range(4096):
+                t0 = time.perf_counter()
+                s = self.robot.read_once()
+                if time.perf_counter() - t0 > 0.0003:
+                    break
+            return arm_state(s)
+        except self._franka.FrankaException as exc:
+            raise CommunicationLost(f"read_once: {type(exc).__name__}: {exc}") from exc
+
+    def set_collision_behavior(self, behavior: CollisionBehavior) -> None:
+        try:
+            self.robot.set_collision_behavior(list(behavior.lower_torque_nominal), list(behavior.upper_torque_nominal),
+                                              list(behavior.lower_force_nominal), list(behavior.upper_force_nominal))
+        except self._franka.CommandException as exc:
+            raise CommandRejected(f"set_collision_behavior: {exc}", self.read_state().robot_mode.name) from exc
+
+    def execute(self, trajectory: JointTrajectory,
+                stop_condition: Optional[StopCondition] = None) -> MotionResult:
+        f = self._franka
+        pos = np.asarray(trajectory.positions, dtype=float)
+        n = len(pos)
+        self._stop.clear()
+        try:
+            ctrl = self.robot.start_joint_position_control(f.ControllerMode.JointImpedance)
+        except f.CommandException as exc:
+            st = self.read_state()
+            raise CommandRejected(f"cannot start a motion: {exc}", st.robot_mode.name,
+                                  st.current_errors) from exc
+        except f.FrankaException as exc:
+            raise self._error(exc, 0, None) from exc
+        self._moving.set()
+        # no garbage-collector pauses inside the 1 kHz loop (a late answer is a missing command)
+        gc_was_on = gc.isenabled()
+        gc.disable()
+        k, cycles = 0, 0
+        last: Optional[ArmState] = None
+        reason: Optional[str] = None
+        hist = [pos[0], pos[0], pos[0]]
+        brake: Optional[np.ndarray] = None
+        b = 0  # rows of the brake profile sent
+        try:
+            while True:
+                s, dt = ctrl.readOnce()
+                ticks = max(1, int(round(dt.to_sec() / DT)))
+                cycles += ticks
+                if stop_condition is not None or self._stop.is_set():
+                    last = arm_state(s)
+                if brake is None:
+                    if reason is None and self._stop.is_set():
+                        reason = "stop() called"
+                    if reason is None and stop_condition is not None:
+                        reason = stop_condition(last)
+                    if reason is not None:  # brake from the commanded state
+                        q, q1, q2 = hist[-1], hist[-2], hist[-3]
+                        brake = self._brake_profile(q, (q - q1) / DT, (q - 2 * q1 + q2) / DT ** 2)
+                if brake is not None:
+                    i = min(b, len(brake) - 1)
+                    cmd, finished = brake[i], i >= len(brake) - 1
+                    b += ticks
+                else:
+                    if cycles > ticks:  # not the first read: row 0 goes out first
+                        k = min(k + ticks, n - 1)
+                    cmd, finished = pos[k], k >= n - 1
+                hist = [hist[-2], hist[-1], cmd]
+                jp = f.JointPositions(list(map(float, cmd)))
+                jp.motion_finished = bool(finished)
+                ctrl.writeOnce(jp)  # with motion_finished, pylibfranka waits for the box's Idle
+                if finished:
+                    break
+        except f.ControlException as exc:
+            del ctrl  # release the client's control lock before anything else talks to the box
+            if "preempted" in str(exc).lower():
+                return MotionResult(False, "stop() called", cycles, self.read_state())
+            raise self._error(exc, cycles, last) from exc
+        except f.FrankaException as exc:
+            del ctrl
+            raise self._error(exc, cycles, last) from exc
+        finally:
+            self._moving.clear()
+            if gc_was_on:
+                gc.enable()
+        del ctrl
+        final = self.read_state()
+        if reason is not None:
+            return MotionResult(False, reason, cycles, final)
+        return MotionResult(True, None, cycles, final)
+
+    def stop(self) -> None:
+        """Brake a running ``execute`` (from another thread) to rest; a no-op otherwise."""
+        if self._moving.is_set():
+            self._stop.set()
+
+    def automatic_error_recovery(self) -> None:
+        try:
+            self.robot.automatic_error_recovery()
+        except self._franka.FrankaException as exc:
+            raise RecoveryFailed(f"automatic_error_recovery: {type(exc).__name__}: {exc}") from exc
+        st = self.read_state()
+        if st.robot_mode != RobotMode.IDLE or st.current_errors:
+            raise RecoveryFailed(f"box still in {st.robot_mode.name} with {st.current_errors}")
+        self._note("AutomaticErrorRecovery: recovered", st.time_s)
+
+    def wait(self, duration_s: float) -> None:
+        if duration_s < 0:
+            raise ValueError(f"duration_s = {duration_s}: must be >= 0")
+        time.sleep(duration_s)
+
+    def event_log(self) -> list[str]:
+        return list(self._events)
+
+    def close(self) -> None:
+        self.robot = None

@@ -1,0 +1,163 @@
+"""The pylibfranka arm driver (drivers.franka_arm) against our FCI emulator, and a short
+acquisition through it compared with the in-process sim run of the same plan.
+
+Each server is ``python -m sim.fci_server`` on its own random loopback address
+(tests/fci_server_process.py). The client is the unmodified pylibfranka.
+"""
+
+from __future__ import annotations
+
+import gc
+import re
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.config import load_scenario
+from drivers.errors import CommandRejected, MotionAborted
+from drivers.robot_model import home_rad, limits_for
+from fci_server_process import ServerProcess  # noqa: E402  (tests/fci_server_process.py)
+from hil.timing import time_path
+
+pytest.importorskip("pylibfranka")
+
+REPO = Path(__file__).resolve().parents[1]
+LIM = limits_for("panda")
+STEP = np.array([0.15, -0.1, 0.1, 0.12, 0.0, 0.1, 0.2])
+
+
+def scenario(host: str, config: Path = REPO / "configs" / "default.toml", *extra: str):
+    return load_scenario(config, ("driver.arm='franka'", f"driver.host='{host}'", "driver.realtime='ignore'",
+                                  "faults=[]") + extra)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    srv = ServerProcess(tmp_path_factory.mktemp("fci"), ("faults=[]",)).start()
+    yield srv
+    assert srv.stop() == 0, srv.stderr()
+
+
+@pytest.fixture
+def arm(server):
+    from drivers.franka_arm import FrankaArmDriver
+
+    a = FrankaArmDriver(scenario(server.host))
+    yield a
+    a.close()
+    del a
+    gc.collect()  # the connection closes before the next test connects
+
+
+def move(arm, sign: float = 1.0, speed: float = 0.5):
+    q0 = arm.read_state().q
+    return time_path(np.array([q0, q0 + sign * STEP]), LIM, speed)
+
+
+def test_driver_reads_state_and_executes_a_timed_motion(arm):
+    st = arm.read_state()
+    assert st.robot_mode.name == "IDLE" and not st.current_errors
+    assert np.allclose(st.q, home_rad(scenario("x")), atol=0.05)
+    traj = move(arm)
+    res = arm.execute(traj)
+    assert res.completed and res.stop_reason is None
+    assert abs(res.cycles - len(traj.positions)) <= 2
+    end = arm.read_state()
+    assert np.abs(end.q - traj.positions[-1]).max() < 1e-5  # float32 on the wire
+    assert np.abs(end.dq).max() < 1e-6 and end.robot_mode.name == "IDLE"
+    assert arm.execute(move(arm, -1.0)).completed
+
+
+def test_injected_reflex_arrives_as_motion_aborted_then_recovery(arm, server):
+    reply = server.side({"kind": "reflex", "reflex": "cartesian_reflex", "motion": "next", "after_s": 0.1})
+    assert reply["ok"], reply
+    with pytest.raises(MotionAborted) as exc:
+        arm.execute(move(arm))
+    assert "cartesian_reflex" in exc.value.errors.names
+    assert "reflex" in str(exc.value).lower()
+    st = arm.read_state()
+    assert st.robot_mode.name == "REFLEX" and "cartesian_reflex" in st.last_motion_errors.names
+    with pytest.raises(CommandRejected):  # no motion starts in Reflex mode
+        arm.execute(time_path(np.array([st.q, st.q + 0.01]), LIM, 0.5))
+    arm.automatic_error_recovery()
+    st = arm.read_state()
+    assert st.robot_mode.name == "IDLE" and not st.current_errors
+    q0 = st.q
+    assert arm.execute(time_path(np.array([q0, home_rad(scenario("x"))]), LIM, 0.5)).completed
+
+
+def test_stop_condition_and_stop_from_another_thread_brake_to_rest(arm):
+    seen = []
+
+    def cond(st):
+        seen.append(st.control_command_success_rate)
+        return "test: stop here" if len(seen) == 200 else None
+
+    traj = time_path(np.array([arm.read_state().q, arm.read_state().q + 3 * STEP]), LIM, 0.5)
+    res = arm.execute(traj, cond)
+    assert not res.completed and res.stop_reason == "test: stop here"
+    assert res.cycles < len(traj.positions)
+    assert np.abs(arm.read_state().dq).max() < 1e-6
+    assert min(seen) > 0.9
+    q0 = arm.read_state().q
+    traj = time_path(np.array([q0, q0 - 3 * STEP]), LIM, 0.5)
+    timer = threading.Timer(0.4, arm.stop)
+    timer.start()
+    t0 = time.monotonic()
+    res = arm.execute(traj)
+    timer.join()
+    assert not res.completed and res.stop_reason == "stop() called"
+    assert time.monotonic() - t0 < 1e-3 * len(traj.positions)  # cut short
+    st = arm.read_state()
+    assert st.robot_mode.name == "IDLE" and np.abs(st.dq).max() < 1e-6
+    assert arm.execute(time_path(np.array([st.q, home_rad(scenario("x"))]), LIM, 0.5)).completed
+
+
+def test_short_acquisition_through_pylibfranka_matches_the_in_process_run(tmp_path):
+    """configs/emulator.toml (48 way-points, one injected reflex) through pylibfranka against
+    the emulator in real time, then the same plan in-process: the same way-points imaged and
+    failed, the same joint states at every exposure within tracking tolerance."""
+    from drivers.franka_arm import FrankaArmDriver
+    from drivers.sim_arm import SimArmDriver
+    from hil.acquisition import Acquisition
+    from hil.journal import read_journal
+    from hil.planner import plan_acquisition
+
+    cfg = REPO / "configs" / "emulator.toml"
+    srv = ServerProcess(tmp_path, (f"planning.cache_dir='{tmp_path / 'cache'}'",), config=cfg).start()
+    try:
+        common = (f"driver.host='{srv.host}'", f"planning.cache_dir='{tmp_path / 'cache'}'",
+                  "detector.backend='none'")
+        sc = load_scenario(cfg, common)
+        assert sc.faults, "the emulator scenario injects a reflex"
+        plan = plan_acquisition(sc, progress=False, log=lambda s: None).plan
+        runs = {}
+        with FrankaArmDriver(sc) as arm:
+            runs["fci"] = Acquisition(sc, plan, arm, tmp_path / "fci", progress=False, log=lambda s: None).run()
+        sim_sc = load_scenario(cfg, common + ("driver.arm='sim'",))
+        with SimArmDriver(sim_sc) as arm:
+            runs["sim"] = Acquisition(sim_sc, plan, arm, tmp_path / "sim", progress=False, log=lambda s: None).run()
+    finally:
+        assert srv.stop() == 0, srv.stderr()
+    # A Python client on a loaded machine without a real-time kernel can miss states; a box
+    # bridging several missed commands mid-motion may then see an acceleration discontinuity,
+    # as a real box would. Such reflexes are counted apart: the server's log must show that
+    # the client was late in exactly those motions.
+    late = [m for m in re.finditer(r"motion (\d+) ended aborted -> Move status REFLEX_ABORTED: \d+ ticks, "
+                                   r"(\d+) missing commands", srv.stderr()) if int(m.group(2)) > 0]
+    assert len(late) <= 2, [m.group(0) for m in late]
+    assert runs["sim"].complete and runs["sim"].reflexes == 1, runs["sim"]
+    assert runs["fci"].complete and runs["fci"].reflexes == 1 + len(late), (runs["fci"], srv.stderr()[-3000:])
+    recs = {k: read_journal(tmp_path / k / "journal.jsonl") for k in runs}
+    exp = {k: {r["waypoint"]: r for r in v if r["type"] == "exposure" and r["use"]} for k, v in recs.items()}
+    failed = {k: sorted(r["waypoint"] for r in v if r["type"] == "failed") for k, v in recs.items()}
+    assert len(failed["sim"]) == 1 and set(failed["sim"]) <= set(failed["fci"])
+    assert set(exp["fci"]) | set(failed["fci"]) == set(exp["sim"]) | set(failed["sim"])
+    assert len(failed["fci"]) == 1 + len(late)
+    worst = max(np.abs(np.subtract(exp["fci"][w]["q_meas"], exp["sim"][w]["q_meas"])).max() for w in exp["fci"])
+    assert worst < 1e-4, worst  # both at their commanded way-points; float32 on the wire
+    homing = [r for r in recs["fci"] if r["type"] == "exposure" and r["homing"]]
+    assert len(homing) == 1 and not homing[0]["use"]
