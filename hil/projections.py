@@ -252,9 +252,16 @@ def imaging(scenario: Scenario, arm, run_dir: Path,
     """The run's X-ray detector (``drivers.factory.make_detector``; None for "none") and
     calibration pool (None without a detector or with ``calibration.enabled = false``);
     saves the detector geometry into the run directory; closes both at the end."""
-    from drivers.factory import make_detector
+    from drivers.factory import LOOPBACK, make_detector
 
-    detector = make_detector(scenario, arm)
+    cfg = scenario.driver
+    if scenario.detector.backend == "sim" and cfg.arm == "franka" and cfg.host not in LOOPBACK:
+        # a real controller: the simulated detector would image a simulated arm, not this one
+        log(f"X-ray detector: none (detector.backend = 'sim' images only the simulated arm, and driver.host = "
+            f"{cfg.host!r} is a real controller)")
+        detector = None
+    else:
+        detector = make_detector(scenario, arm)
     pool = None
     try:
         if detector is not None:
@@ -266,7 +273,7 @@ def imaging(scenario: Scenario, arm, run_dir: Path,
                    f"in {pool.workers} worker process(es)" if pool.workers else "in the main process")
             log(f"X-ray detector: {scenario.detector.backend}, {g.cols} x {g.rows} px (binning "
                 f"{scenario.detector.binning}); calibration {how}")
-        else:
+        elif scenario.detector.backend == "none":
             log("X-ray detector: none (no images)")
         yield detector, pool
     finally:

@@ -161,3 +161,24 @@ def test_short_acquisition_through_pylibfranka_matches_the_in_process_run(tmp_pa
     assert worst < 1e-4, worst  # both at their commanded way-points; float32 on the wire
     homing = [r for r in recs["fci"] if r["type"] == "exposure" and r["homing"]]
     assert len(homing) == 1 and not homing[0]["use"]
+
+
+def test_real_robot_scenario_differs_from_the_emulator_one_only_in_the_driver():
+    import dataclasses
+
+    em = load_scenario(REPO / "configs" / "emulator.toml")
+    real = load_scenario(REPO / "configs" / "franka.toml")
+    assert (em.driver.arm, em.driver.host, em.driver.realtime) == ("franka", "127.0.0.1", "ignore")
+    assert real.driver.arm == "franka" and real.driver.realtime == "enforce" and real.driver.host != em.driver.host
+    same = lambda s: dataclasses.replace(s, name="", driver=em.driver, faults=())  # noqa: E731
+    assert same(em) == same(real)  # faults are the emulator's only
+
+
+def test_no_simulated_images_of_a_real_arm(tmp_path):
+    from hil.projections import imaging
+
+    sc = load_scenario(REPO / "configs" / "franka.toml")
+    lines: list[str] = []
+    with imaging(sc, object(), tmp_path, lines.append) as (detector, pool):
+        assert detector is None and pool is None
+    assert "images only the simulated arm" in lines[0]
