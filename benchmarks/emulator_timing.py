@@ -45,6 +45,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # the server inherits these
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
+import contextlib
 import gc
 import json
 import random
@@ -98,13 +99,28 @@ def make_path(scenario, duration_s: float, spread_rad: float, seed: int):
     return wps, time_path(wps, lim, scenario.speed_factor)
 
 
+@contextlib.contextmanager
+def quiet_stdout():
+    """Silence file descriptor 1 (pybullet prints on connecting), so stdout holds the report."""
+    sys.stdout.flush()
+    saved, null = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 1)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
+
+
 def check_path_offline(scenario, traj) -> float:
     """Stream the path through the in-process box with the lab (every check, no timing);
     raise if it trips. Returns the smallest self-collision distance (m, every 10th row)."""
     from sim.box import ControllerBox
     from sim.lab import Lab
 
-    lab = Lab(scenario, gui=False)
+    with quiet_stdout():
+        lab = Lab(scenario, gui=False)
     try:
         box = ControllerBox(scenario, lab)
         box.start_motion()
@@ -114,7 +130,8 @@ def check_path_offline(scenario, traj) -> float:
                              f"{out.detail}); choose another --seed")
         return min(box.self_collision.min_distance(q)[0] for q in traj.positions[::10])
     finally:
-        lab.close()
+        with quiet_stdout():
+            lab.close()
 
 
 # ---------------------------------------------------------------------------------------
@@ -370,6 +387,9 @@ def main() -> int:
           f"(bridge {scenario.box.bridge_cycles})")
     for r in reflexes + failed:
         print(f"run {r.k}: {r.result} {', '.join(r.flags)}: {r.detail}")
+        for ln in r.warnings:
+            if "aborted at cycle" in ln or ln.startswith(("W ", "E ")):
+                print(f"  server: {ln}")
     if reflexes or failed or args.keep_logs:
         print(f"server logs: {logdir}")
     else:

@@ -439,7 +439,7 @@ def test_injected_reflex_start_refused_recovery_then_motion_again(client, idle_s
 
 
 def test_stop_from_another_thread_preempts_the_motion(client):
-    timer = threading.Timer(0.5, client.robot.stop)
+    timer = threading.Timer(1.0, client.robot.stop)  # mid-way through the 2 s motion, even if it starts late
     timer.start()
     try:
         run = quintic_motion(client, [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0], 2.0)
