@@ -175,7 +175,7 @@ def main(argv=None) -> int:
     table = {s: (statistics.median(r[s][0] for r in per_run), statistics.median(r[s][1] for r in per_run))
              for s in STAGES}
 
-    print(f"\n| stage | median (ms/image) | p95 (ms/image) |\n|---|---|---|")
+    print("\n| stage | median (ms/image) | p95 (ms/image) |\n|---|---|---|")
     for s in STAGES:
         print(f"| {s} | {table[s][0]:.2f} | {table[s][1]:.2f} |")
     print(f"(over {n} images, each the median of {args.runs} runs; total = wall time of calibrate(), one core; "

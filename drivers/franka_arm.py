@@ -34,6 +34,15 @@ from drivers.trajectory import JointTrajectory
 DT = 0.001
 
 
+def franka_errors(franka) -> tuple[type, ...]:
+    """Every exception pylibfranka raises: its classes are siblings (ControlException,
+    CommandException, NetworkException, ... derive from RuntimeError, not from
+    FrankaException), so catching FrankaException alone misses most of them."""
+    names = ("FrankaException", "ControlException", "CommandException", "NetworkException",
+             "InvalidOperationException", "RealtimeException")
+    return tuple(getattr(franka, n) for n in names if hasattr(franka, n))
+
+
 def _flags(errors) -> ErrorFlags:
     """ErrorFlags of a pylibfranka ``Errors`` object (one bool attribute per libfranka name)."""
     return ErrorFlags(tuple(bool(getattr(errors, n, False)) for n in ERROR_NAMES))
@@ -63,6 +72,7 @@ class FrankaArmDriver(ArmDriver):
         except ImportError as exc:  # pragma: no cover - a dependency of the project
             raise ConfigurationError(f"driver.arm = 'franka' needs pylibfranka: {exc}") from exc
         self._franka = franka
+        self._errors = franka_errors(franka)
         cfg = scenario.driver
         rt = {"enforce": franka.RealtimeConfig.kEnforce, "ignore": franka.RealtimeConfig.kIgnore}[cfg.realtime]
         try:
@@ -72,7 +82,7 @@ class FrankaArmDriver(ArmDriver):
         except franka.RealtimeException as exc:
             raise ConfigurationError(f"driver.realtime = 'enforce' needs a real-time kernel ({exc}); for the "
                                      f"emulator use driver.realtime = 'ignore'") from exc
-        except franka.FrankaException as exc:
+        except franka_errors(franka) as exc:
             raise CommunicationLost(f"controller box at {cfg.host}: {type(exc).__name__}: {exc}") from exc
         self.host = cfg.host
         self.limits = limits_for(scenario.robot.model).scaled(max(scenario.speed_factor, 0.1))
@@ -90,7 +100,7 @@ class FrankaArmDriver(ArmDriver):
         f = self._franka
         try:
             st = arm_state(self.robot.read_once())
-        except f.FrankaException:
+        except self._errors:
             st = last
         msg = str(exc)
         t = st.time_s if st is not None else float("nan")
@@ -134,7 +144,7 @@ class FrankaArmDriver(ArmDriver):
                 if time.perf_counter() - t0 > 0.0003:
                     break
             return arm_state(s)
-        except self._franka.FrankaException as exc:
+        except self._errors as exc:
             raise CommunicationLost(f"read_once: {type(exc).__name__}: {exc}") from exc
 
     def set_collision_behavior(self, behavior: CollisionBehavior) -> None:
@@ -156,7 +166,7 @@ class FrankaArmDriver(ArmDriver):
             st = self.read_state()
             raise CommandRejected(f"cannot start a motion: {exc}", st.robot_mode.name,
                                   st.current_errors) from exc
-        except f.FrankaException as exc:
+        except self._errors as exc:
             raise self._error(exc, 0, None) from exc
         self._moving.set()
         # no garbage-collector pauses inside the 1 kHz loop (a late answer is a missing command)
@@ -197,19 +207,19 @@ class FrankaArmDriver(ArmDriver):
                 ctrl.writeOnce(jp)  # with motion_finished, pylibfranka waits for the box's Idle
                 if finished:
                     break
-        except f.ControlException as exc:
-            del ctrl  # release the client's control lock before anything else talks to the box
-            if "preempted" in str(exc).lower():
-                return MotionResult(False, "stop() called", cycles, self.read_state())
-            raise self._error(exc, cycles, last) from exc
-        except f.FrankaException as exc:
-            del ctrl
-            raise self._error(exc, cycles, last) from exc
+        except self._errors as exc:
+            failure: Optional[Exception] = exc
+        else:
+            failure = None
         finally:
             self._moving.clear()
             if gc_was_on:
                 gc.enable()
-        del ctrl
+        del ctrl  # release the client's control lock before anything else talks to the box
+        if failure is not None:
+            if isinstance(failure, f.ControlException) and "preempted" in str(failure).lower():
+                return MotionResult(False, "stop() called", cycles, self.read_state())
+            raise self._error(failure, cycles, last) from failure
         final = self.read_state()
         if reason is not None:
             return MotionResult(False, reason, cycles, final)
@@ -223,7 +233,7 @@ class FrankaArmDriver(ArmDriver):
     def automatic_error_recovery(self) -> None:
         try:
             self.robot.automatic_error_recovery()
-        except self._franka.FrankaException as exc:
+        except self._errors as exc:
             raise RecoveryFailed(f"automatic_error_recovery: {type(exc).__name__}: {exc}") from exc
         st = self.read_state()
         if st.robot_mode != RobotMode.IDLE or st.current_errors:

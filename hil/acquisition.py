@@ -30,7 +30,6 @@ across kills and ``--resume``: a way-point already recorded is never visited aga
 from __future__ import annotations
 
 import dataclasses
-import time
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -43,7 +42,6 @@ from drivers.base import ArmDriver
 from drivers.config import Scenario
 from drivers.errors import ArmError, MotionAborted
 from drivers.robot_model import home_rad, limits_for
-from drivers.trajectory import JointTrajectory
 from hil.journal import Journal, read_journal
 from hil.plan_store import Plan
 from hil.progress import Progress

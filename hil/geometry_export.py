@@ -1,8 +1,8 @@
 """Per-view cone-beam geometry in the reconstruction (object) frame, for ASTRA and RTK.
 
-numpy only: the detector geometry is duck-typed (anything with ``source_m``,
-``detector_centre_m``, ``u_m``, ``v_m``, ``cols`` and ``rows`` like ``sim.xray.ConeBeamGeometry``),
-so nothing here imports pybullet or the simulator.
+numpy only: the detector geometry is a ``drivers.detector.ConeBeamGeometry`` (or anything with
+its ``source_m``, ``detector_centre_m``, ``u_m``, ``v_m``, ``cols`` and ``rows``), so nothing
+here imports pybullet or the simulator.
 
 Frames and units
 ----------------

@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import gc
 import json
-import os
 import random
-import re
 import signal
 import socket
 import subprocess
@@ -35,7 +33,7 @@ from drivers.robot_model import forward_kinematics, home_rad, limits_for
 from fci_server_process import ServerProcess  # noqa: E402  (tests/fci_server_process.py)
 from sim import fci_protocol as fp
 
-pl = pytest.importorskip("pylibfranka")
+import pylibfranka as pl  # noqa: E402  (a project dependency)
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "default.toml"

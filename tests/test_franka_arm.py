@@ -22,7 +22,6 @@ from drivers.robot_model import home_rad, limits_for
 from fci_server_process import ServerProcess  # noqa: E402  (tests/fci_server_process.py)
 from hil.timing import time_path
 
-pytest.importorskip("pylibfranka")
 
 REPO = Path(__file__).resolve().parents[1]
 LIM = limits_for("panda")
@@ -182,3 +181,11 @@ def test_no_simulated_images_of_a_real_arm(tmp_path):
     with imaging(sc, object(), tmp_path, lines.append) as (detector, pool):
         assert detector is None and pool is None
     assert "images only the simulated arm" in lines[0]
+
+
+def test_no_box_at_the_address_is_communication_lost():
+    from drivers.errors import CommunicationLost
+    from drivers.franka_arm import FrankaArmDriver
+
+    with pytest.raises(CommunicationLost, match="127.0.0.99"):
+        FrankaArmDriver(scenario("127.0.0.99"))  # nothing listens there

@@ -2,7 +2,7 @@
 
 Each exporter is checked against ``ConeBeamGeometry.project_points`` of the lab-mapped points,
 through an independent re-implementation of the toolbox's documented convention here. The
-last tests run the real itk-rtk (skipped unless ``itk`` with its RTK module is importable).
+last tests run the real itk-rtk (a project dependency).
 """
 
 from __future__ import annotations
@@ -401,15 +401,13 @@ def test_module_imports_neither_pybullet_nor_sim():
 
 
 # ---------------------------------------------------------------------------------------
-# the real itk-rtk (runs where it is installed)
+# the real itk-rtk
 
 @pytest.fixture(scope="module")
 def rtk():
-    itk = pytest.importorskip("itk")
-    try:
-        from itk import RTK
-    except (ImportError, AttributeError):
-        pytest.skip("itk is installed without RTK (pip install itk-rtk)")
+    import itk  # itk-rtk is a project dependency: a missing one is a failure, not a skip
+    from itk import RTK
+
     return itk, RTK
 
 
