@@ -4,13 +4,15 @@ flags as the in-process sim driver (``drivers.sim_arm``).
 
 ``execute`` is libfranka's own pattern: ``start_joint_position_control(JointImpedance)``,
 then a readOnce/writeOnce loop that sends one joint position per 1 ms state. The state's
-time step (``Duration``) says how many 1 ms ticks passed since the last read; the loop
-advances through the trajectory by that many rows, so a late read never stretches the
-motion in time (the box sees a missing command, which it bridges, not a slowed one).
+time (its message id) says which box cycle the command is for, so a late read never
+stretches the motion in time. The box fills a command that came too late by extrapolating;
+``drivers.command_stream.CommandStream`` notices that from the state and returns to the
+trajectory along a jerk-limited Ruckig profile instead of jumping back to it (a jump is an
+acceleration_discontinuity reflex on the box).
 
 A stop condition that fires, or ``stop()`` from another thread, ends the motion by braking:
-the driver streams a Ruckig profile from the commanded state to rest within the scaled
-limits, then sends motion_finished (so the arm always ends at rest on its own commands).
+the driver streams a Ruckig profile from the box's commanded state (q_d, dq_d, ddq_d) to
+rest within the scaled limits, then sends motion_finished (so the arm always ends at rest on its own commands).
 
 Units: rad, rad/s, s; frames: the robot base.
 """
@@ -25,6 +27,7 @@ from typing import Optional
 import numpy as np
 
 from drivers.base import ArmDriver, ArmState, CollisionBehavior, MotionResult, RobotMode, StopCondition
+from drivers.command_stream import CommandStream, Headroom, box_history, end_state
 from drivers.config import Scenario
 from drivers.errors import (ERROR_NAMES, CommandRejected, CommunicationLost, ConfigurationError, ErrorFlags,
                             MotionAborted, RecoveryFailed, UserStopped)
@@ -85,7 +88,9 @@ class FrankaArmDriver(ArmDriver):
         except franka_errors(franka) as exc:
             raise CommunicationLost(f"controller box at {cfg.host}: {type(exc).__name__}: {exc}") from exc
         self.host = cfg.host
-        self.limits = limits_for(scenario.robot.model).scaled(max(scenario.speed_factor, 0.1))
+        box_limits = limits_for(scenario.robot.model)
+        self.limits = box_limits.scaled(max(scenario.speed_factor, 0.1))
+        self.headroom = Headroom.of(box_limits, scenario.speed_factor)
         self._stop = threading.Event()
         self._moving = threading.Event()
         self._events: list[str] = []
@@ -158,7 +163,6 @@ class FrankaArmDriver(ArmDriver):
                 stop_condition: Optional[StopCondition] = None) -> MotionResult:
         f = self._franka
         pos = np.asarray(trajectory.positions, dtype=float)
-        n = len(pos)
         self._stop.clear()
         try:
             ctrl = self.robot.start_joint_position_control(f.ControllerMode.JointImpedance)
@@ -172,36 +176,29 @@ class FrankaArmDriver(ArmDriver):
         # no garbage-collector pauses inside the 1 kHz loop (a late answer is a missing command)
         gc_was_on = gc.isenabled()
         gc.disable()
-        k, cycles = 0, 0
+        stream = CommandStream(pos, self.headroom)
+        cycles, tick0 = 0, None
         last: Optional[ArmState] = None
         reason: Optional[str] = None
-        hist = [pos[0], pos[0], pos[0]]
-        brake: Optional[np.ndarray] = None
-        b = 0  # rows of the brake profile sent
+        braking = False
         try:
             while True:
-                s, dt = ctrl.readOnce()
-                ticks = max(1, int(round(dt.to_sec() / DT)))
-                cycles += ticks
+                s, _ = ctrl.readOnce()
+                tick = int(round(s.time.to_sec() / DT))
+                tick0 = tick if tick0 is None else tick0
+                cycles = tick - tick0 + 1
                 if stop_condition is not None or self._stop.is_set():
                     last = arm_state(s)
-                if brake is None:
+                if not braking:
                     if reason is None and self._stop.is_set():
                         reason = "stop() called"
                     if reason is None and stop_condition is not None:
                         reason = stop_condition(last)
-                    if reason is not None:  # brake from the commanded state
-                        q, q1, q2 = hist[-1], hist[-2], hist[-3]
-                        brake = self._brake_profile(q, (q - q1) / DT, (q - 2 * q1 + q2) / DT ** 2)
-                if brake is not None:
-                    i = min(b, len(brake) - 1)
-                    cmd, finished = brake[i], i >= len(brake) - 1
-                    b += ticks
-                else:
-                    if cycles > ticks:  # not the first read: row 0 goes out first
-                        k = min(k + ticks, n - 1)
-                    cmd, finished = pos[k], k >= n - 1
-                hist = [hist[-2], hist[-1], cmd]
+                    if reason is not None:  # brake from what the box commands now
+                        hist = box_history(s.q_d, s.dq_d, s.ddq_d)
+                        stream.retarget(self._brake_profile(*end_state(hist)), tick, hist)
+                        braking = True
+                cmd, finished = stream.command(tick, s.q_d, s.dq_d, s.ddq_d)
                 jp = f.JointPositions(list(map(float, cmd)))
                 jp.motion_finished = bool(finished)
                 ctrl.writeOnce(jp)  # with motion_finished, pylibfranka waits for the box's Idle
@@ -216,6 +213,9 @@ class FrankaArmDriver(ArmDriver):
             if gc_was_on:
                 gc.enable()
         del ctrl  # release the client's control lock before anything else talks to the box
+        if stream.rejoins:
+            self._note(f"the box filled missing commands {stream.rejoins} time(s) in this motion; the commands "
+                       f"returned to the trajectory jerk-limited", last.time_s if last is not None else None)
         if failure is not None:
             if isinstance(failure, f.ControlException) and "preempted" in str(failure).lower():
                 return MotionResult(False, "stop() called", cycles, self.read_state())

@@ -141,21 +141,24 @@ def test_short_acquisition_through_pylibfranka_matches_the_in_process_run(tmp_pa
             runs["sim"] = Acquisition(sim_sc, plan, arm, tmp_path / "sim", progress=False, log=lambda s: None).run()
     finally:
         assert srv.stop() == 0, srv.stderr()
-    # A Python client on a loaded machine without a real-time kernel can miss states; a box
-    # bridging several missed commands mid-motion may then see an acceleration discontinuity,
-    # as a real box would. Such reflexes are counted apart: the server's log must show that
-    # the client was late in exactly those motions.
-    late = [m for m in re.finditer(r"motion (\d+) ended aborted -> Move status REFLEX_ABORTED: \d+ ticks, "
-                                   r"(\d+) missing commands", srv.stderr()) if int(m.group(2)) > 0]
-    assert len(late) <= 2, [m.group(0) for m in late]
+    # The client misses states on this VM now and then; the box bridges them and the driver
+    # returns to the trajectory smoothly (drivers/command_stream.py), so the only reflex of
+    # the run is the injected one. A client stalled beyond the box's bridge (20 ms) would be
+    # a communication_constraints_violation, not a spurious discontinuity: allowed once, as a
+    # real box would raise it too.
+    aborted = re.findall(r"motion \d+ ended aborted -> Move status REFLEX_ABORTED: [^\n]*", srv.stderr())
+    stalls = [a for a in aborted if "communication_constraints_violation" in a]
+    others = [a for a in aborted if a not in stalls]
+    assert len(others) == 1 and "injected fault" in others[0], aborted
+    assert len(stalls) <= 1, stalls
     assert runs["sim"].complete and runs["sim"].reflexes == 1, runs["sim"]
-    assert runs["fci"].complete and runs["fci"].reflexes == 1 + len(late), (runs["fci"], srv.stderr()[-3000:])
+    assert runs["fci"].complete and runs["fci"].reflexes == 1 + len(stalls), (runs["fci"], srv.stderr()[-3000:])
     recs = {k: read_journal(tmp_path / k / "journal.jsonl") for k in runs}
     exp = {k: {r["waypoint"]: r for r in v if r["type"] == "exposure" and r["use"]} for k, v in recs.items()}
     failed = {k: sorted(r["waypoint"] for r in v if r["type"] == "failed") for k, v in recs.items()}
     assert len(failed["sim"]) == 1 and set(failed["sim"]) <= set(failed["fci"])
     assert set(exp["fci"]) | set(failed["fci"]) == set(exp["sim"]) | set(failed["sim"])
-    assert len(failed["fci"]) == 1 + len(late)
+    assert len(failed["fci"]) == 1 + len(stalls)
     worst = max(np.abs(np.subtract(exp["fci"][w]["q_meas"], exp["sim"][w]["q_meas"])).max() for w in exp["fci"])
     assert worst < 1e-4, worst  # both at their commanded way-points; float32 on the wire
     homing = [r for r in recs["fci"] if r["type"] == "exposure" and r["homing"]]
