@@ -1,8 +1,9 @@
 """The typed scenario: every setting of a run, loaded from TOML into frozen dataclasses.
 
 Frames and units. The lab frame has its origin at the isocentre, x along the central
-ray from the source to the detector, z up; lengths are in m, angles in the config in deg
-(converted to rad by the code that uses them), times in s.
+ray from the source to the detector, z up; lengths are in m (the ``reconstruction`` section:
+mm, as the reconstruction tools), angles in the config in deg (converted to rad by the code
+that uses them), times in s.
 
 Layering: file, then ``--set key=value`` overrides (dotted keys, TOML values). Every
 problem (unknown key, wrong type, out of range, impossible geometry) is collected and
@@ -334,6 +335,9 @@ class DetectorConfig:
                         1.0, 1e7)
     gain_amplitude: float = _f(0.02, "", "sim: flat-field gain map range 1 +- this (smooth, seeded)", 0.0, 0.5)
     noise: bool = _f(True, "", "sim: Poisson noise on (false: expected counts, rounded)")
+    flats: int = _f(10, "", "flat-field images (nothing in the beam) taken at the start of imaging, "
+                    "projections/flat_NNN.tif; the reconstruction divides by their mean (0: none, it then assumes "
+                    "detector.photons with gain 1)", 0, 1000)
 
 
 @dataclass(frozen=True)
@@ -370,6 +374,33 @@ class CalibrationConfig:
 
 
 @dataclass(frozen=True)
+class ReconstructionConfig:
+    """``hil reconstruct``: lengths in mm here, as in the reconstruction tools (RTK)."""
+
+    method: str = _f("auto", "", "fdk (filtered back-projection, a circular orbit about the sample axis), cg "
+                     "(conjugate gradient, Tikhonov-regularised weighted least squares, any trajectory) or auto "
+                     "(fdk for a circular trajectory, cg otherwise)", choices=("auto", "fdk", "cg"))
+    size: int = _f(128, "voxels", "voxels along each axis of the cubic volume (centred on the sample centre)",
+                   8, 1024)
+    spacing_mm: float = _f(0.4, "mm", "voxel size", 0.001, 100.0, lo_open=True)
+    iterations: int = _f(30, "", "cg: iterations (the paper: 30)", 1, 10000)
+    regularisation: float = _f(0.01, "", "cg: Tikhonov weight relative to the data term's scale (views x voxel^4 / "
+                               "pixel at the isocentre^2, about twice the diagonal of the normal matrix; 0: none)",
+                               0.0, 1e6)
+    binning: int = _f(0, "", "n x n binning of the line integrals before reconstruction (0: auto, the largest n "
+                      "whose pixel at the isocentre is at most the voxel size)", 0, 64)
+    outer_size: int = _f(48, "voxels", "cg: voxels along the longest side of a coarse first pass over the whole "
+                         "holder (its cylinder's box); what it finds outside the volume is forward-projected and "
+                         "subtracted, so material outside the volume does not leak into it (0: off)", 0, 1024)
+    hann_cut: float = _f(0.8, "", "fdk: cut frequency of the Hann window of the ramp filter, fraction of Nyquist "
+                         "(0: no window)", 0.0, 1.0)
+    threads: int = _f(0, "", "threads RTK uses (0: every CPU)", 0, 1024)
+    geometry: str = _f("calibrated", "", "per-view geometry: calibrated (from the helix, geometry/rtk_geometry.xml) "
+                       "or reported (the joint sensors' poses in the journal, uncalibrated)",
+                       choices=("calibrated", "reported"))
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = _f("default", "", "scenario name")
     seed: int = _f(0, "", "seed of every random process of the run", 0, 2**63 - 1)
@@ -393,6 +424,7 @@ class Scenario:
     emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    reconstruction: ReconstructionConfig = field(default_factory=ReconstructionConfig)
 
 
 # ---------------------------------------------------------------------------------------

@@ -32,6 +32,11 @@ column index grows to the right and the row index grows downwards, as in an imag
   ((cols-1)/2, (rows-1)/2), e.g. (359.5, 359.5) for 720 x 720 binned pixels.
 
 Time. ``Exposure.time_s`` is on the box clock (``drivers.base.ArmState.time_s``).
+
+Flat fields. ``Detector.expose_flat`` takes an image with nothing in the beam (the same
+source, gain and exposure; the caller makes sure the beam is empty, e.g. with the holder at
+homing, which is outside the beam). A reconstruction divides the exposures by the mean of
+such flats: ``I / I_flat`` is the transmission, free of the detector's gain pattern.
 """
 
 from __future__ import annotations
@@ -213,6 +218,17 @@ class Detector(ABC):
         detector does not move anything. ``index`` numbers the exposure (default: one more
         than the last); a resumed run passes it so that numbering (and a simulator's noise)
         continues where it stopped."""
+
+    def expose_flat(self, time_s: float, exposure_s: float, index: int = 0) -> Exposure:
+        """Take one flat-field image now: the beam with nothing in it, ``exposure_s`` s.
+
+        ``index`` numbers the flats (0-based, their own sequence: a flat does not advance the
+        exposure numbering of ``expose``). The returned Exposure has ``metadata["flat"] =
+        True`` and a ``reported_pose`` of NaNs (no object). The caller must make sure nothing
+        is in the beam. Backends that cannot take flats raise NotImplementedError (this
+        default), and a run then has none (the reconstruction falls back to nominal counts).
+        """
+        raise NotImplementedError(f"{type(self).__name__} cannot take flat-field images")
 
     @abstractmethod
     def close(self) -> None:

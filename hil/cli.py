@@ -5,6 +5,11 @@
         the arm driver, write the run directory (journal, plan, statistics, coverage map)
     hil plan [--config FILE] [--set ...] [--no-cache]      plan only, print the summary
     hil report RUN_DIR                                    tables and map of a run
+    hil reconstruct RUN_DIR [--method fdk|cg|auto] [--size N] [--spacing MM] [--iterations N]
+                    [--regularisation X] [--binning N] [--threads N] [--geometry calibrated|reported]
+                    [--out DIR] [--set key=value ...]
+        the run's volume with RTK (FDK or conjugate gradient) from its calibrated (or the
+        sensors' reported) geometry: volume.mha, three slice PNGs, summary.json
     hil reachability [--config FILE] [--set ...] [--out DIR]
         the paper's reachability table: straight/curved x circular/spherical, plus the
         two theoretical variants (planning only)
@@ -52,6 +57,22 @@ def _parser() -> argparse.ArgumentParser:
     pp.add_argument("--no-cache", action="store_true", help="replan even if a cached plan matches")
     rep = sub.add_parser("report", help="statistics and coverage map of a run directory")
     rep.add_argument("run_dir", type=Path)
+    rc = sub.add_parser("reconstruct", help="reconstruct a run directory's volume with RTK (FDK or conjugate "
+                                            "gradient); settings from the run's [reconstruction], then the flags")
+    rc.add_argument("run_dir", type=Path)
+    rc.add_argument("--method", choices=("auto", "fdk", "cg"), help="auto: fdk for a circular run, cg otherwise")
+    rc.add_argument("--size", type=int, metavar="N", help="voxels along each axis of the cubic volume")
+    rc.add_argument("--spacing", type=float, metavar="MM", help="voxel size, mm")
+    rc.add_argument("--iterations", type=int, metavar="N", help="cg iterations")
+    rc.add_argument("--regularisation", type=float, metavar="X", help="cg: relative Tikhonov weight")
+    rc.add_argument("--binning", type=int, metavar="N", help="n x n binning of the projections (0: auto)")
+    rc.add_argument("--threads", type=int, metavar="N", help="RTK threads (0: every CPU)")
+    rc.add_argument("--geometry", choices=("calibrated", "reported"),
+                    help="calibrated (from the helix) or reported (the joint sensors, uncalibrated)")
+    rc.add_argument("--out", type=Path, default=None, metavar="DIR",
+                    help="output directory (default RUN_DIR/reconstruction-<method>-<geometry>)")
+    rc.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a key of the run's scenario, e.g. --set reconstruction.hann_cut=0.5")
     rb = sub.add_parser("reachability", help="the paper's reachability table in one command")
     scenario_args(rb, gui=False)
     rb.add_argument("--out", type=Path, default=Path("reachability"), help="output directory")
@@ -212,6 +233,31 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+#: ``hil reconstruct`` flags and the [reconstruction] keys they set.
+RECONSTRUCT_FLAGS = {"method": "method", "size": "size", "spacing": "spacing_mm", "iterations": "iterations",
+                     "regularisation": "regularisation", "binning": "binning", "threads": "threads",
+                     "geometry": "geometry"}
+
+
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    from hil.reconstruction import ReconstructionError, reconstruct_run
+
+    overrides = list(args.overrides)
+    for flag, key in RECONSTRUCT_FLAGS.items():
+        value = getattr(args, flag)
+        if value is not None:
+            overrides.append(f"reconstruction.{key}={value!r}" if isinstance(value, (int, float))
+                             else f"reconstruction.{key}={value}")
+    try:
+        reconstruct_run(args.run_dir, out_dir=args.out, overrides=tuple(overrides))
+    except ReconstructionError as exc:
+        if exc.exit_code == 2:
+            raise UsageError(str(exc)) from None
+        print(f"reconstruction failed: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _cmd_reachability(args: argparse.Namespace) -> int:
     from hil.reachability import sweep
 
@@ -252,7 +298,8 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
     return 0  # pragma: no cover - execv does not return
 
 
-COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "report": _cmd_report, "reachability": _cmd_reachability,
+COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "report": _cmd_report, "reconstruct": _cmd_reconstruct,
+            "reachability": _cmd_reachability,
             "demo": _cmd_demo, "config": _cmd_config,
             "emulator": _cmd_emulator}
 

@@ -298,14 +298,36 @@ def rtk_matrix(params: dict[str, float]) -> np.ndarray:
     sx, sy = float(params["SourceOffsetX"]), float(params["SourceOffsetY"])
     px, py = float(params["ProjectionOffsetX"]), float(params["ProjectionOffsetY"])
     rot = np.eye(4)
-    rot[:3, :3] = (_rot_z(-math.radians(float(params["InPlaneAngle"])))
-                   @ _rot_x(-math.radians(float(params["OutOfPlaneAngle"])))
-                   @ _rot_y(-math.radians(float(params["GantryAngle"]))))
+    rot[:3, :3] = rtk_rotation(params)
     shift2d = np.array([[1.0, 0.0, sx - px], [0.0, 1.0, sy - py], [0.0, 0.0, 1.0]])
     magnify = np.array([[-sdd, 0.0, 0.0, 0.0], [0.0, -sdd, 0.0, 0.0], [0.0, 0.0, 1.0, -sid]])
     shift3d = np.eye(4)
     shift3d[0, 3], shift3d[1, 3] = -sx, -sy
     return shift2d @ magnify @ shift3d @ rot
+
+
+def rtk_rotation(params: dict[str, float]) -> np.ndarray:
+    """(3, 3) M_R = Rz(-InPlaneAngle) Rx(-OutOfPlaneAngle) Ry(-GantryAngle) of one view's
+    parameters (angles in degrees): its rows are RTK's x', y', z' in object coordinates."""
+    return (_rot_z(-math.radians(float(params["InPlaneAngle"])))
+            @ _rot_x(-math.radians(float(params["OutOfPlaneAngle"])))
+            @ _rot_y(-math.radians(float(params["GantryAngle"]))))
+
+
+def view_vectors_from_rtk(params: dict[str, float], pitch_u_mm: float, pitch_v_mm: float) -> dict[str, np.ndarray]:
+    """The inverse of ``rtk_parameters``: ``view_vectors``' source, detector centre and the
+    column / row steps (object frame, mm) of one view's nine RTK parameters (mm, degrees),
+    for a detector of the given pixel pitches (mm; RTK's parameters do not hold them).
+
+    With M_R's rows x', y', z' (``rtk_rotation``): source = M_R^T (SourceOffsetX,
+    SourceOffsetY, SID), detector centre = M_R^T (ProjectionOffsetX, ProjectionOffsetY,
+    SID - SDD), u = pitch_u x', v = -pitch_v y' (our rows run down the image, y' up)."""
+    m = rtk_rotation(params)
+    sid, sdd = float(params["SourceToIsocenterDistance"]), float(params["SourceToDetectorDistance"])
+    src = m.T @ np.array([float(params["SourceOffsetX"]), float(params["SourceOffsetY"]), sid])
+    det = m.T @ np.array([float(params["ProjectionOffsetX"]), float(params["ProjectionOffsetY"]), sid - sdd])
+    return {"source_mm": src, "detector_centre_mm": det, "u_mm": float(pitch_u_mm) * m[0],
+            "v_mm": -float(pitch_v_mm) * m[1]}
 
 
 def rtk_projection_image_info(geometry: ConeBeamGeometry) -> dict:

@@ -7,6 +7,10 @@ Files (in the run directory):
   binned detector image as the detector returned it (no flat-field correction), with a JSON
   ImageDescription: exposure index, way-point (-1: homing), homing, box time (s), binning,
   exposure time (s), reported pose (4x4 lab-from-cylinder, m).
+* ``projections/flat_NNN.tif``: flat field NNN (0-based), ``detector.flats`` of them taken at
+  the start of imaging, before the arm moves (only if the holder is out of the beam there, as
+  at the home pose: ``holder_in_beam``; ``take_flats``), uint16 like the exposures, with a JSON ImageDescription: flat (true), flat index, box time
+  (s), binning, exposure time (s). A resumed run takes only the ones missing.
 
 Calibration runs in ``calibration.workers`` processes (``0``: in the main process, in line).
 Each worker reads the TIFF back from disk, so what is calibrated is what was saved and a
@@ -38,14 +42,26 @@ def projection_name(index: int) -> str:
     return f"{PROJECTIONS_DIR}/exp_{int(index):05d}.tif"
 
 
-def write_projection(run_dir: Path, index: int, image: np.ndarray, meta: dict) -> str:
-    """Write one exposure as TIFF (written to a temporary name, then renamed: a kill never
-    leaves half a file under the final name). Returns the name relative to ``run_dir``."""
+def flat_name(index: int) -> str:
+    """The file name (relative to the run directory) of flat field ``index``."""
+    return f"{PROJECTIONS_DIR}/flat_{int(index):03d}.tif"
+
+
+def flat_names(run_dir: Path) -> list[str]:
+    """The flat-field files of a run directory (names relative to it), in index order."""
+    d = Path(run_dir) / PROJECTIONS_DIR
+    return sorted(f"{PROJECTIONS_DIR}/{p.name}" for p in d.glob("flat_*.tif")) if d.is_dir() else []
+
+
+def write_projection(run_dir: Path, index: int, image: np.ndarray, meta: dict, name: Optional[str] = None) -> str:
+    """Write one exposure (or, with ``name``, any image such as a flat) as TIFF (written to a
+    temporary name, then renamed: a kill never leaves half a file under the final name).
+    Returns the name relative to ``run_dir``."""
     import tifffile
 
     from hil.journal import _plain
 
-    name = projection_name(index)
+    name = projection_name(index) if name is None else name
     path = Path(run_dir) / name
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tif.part")
@@ -246,12 +262,70 @@ class CalibrationPool:
         self.close()
 
 
+def holder_in_beam(scenario: Scenario, geometry, lab_from_cylinder: np.ndarray) -> bool:
+    """Whether the holder's POM cylinder (its bounding box, at the 4x4 lab-from-cylinder pose,
+    m) can cast a shadow on the detector: the bounding box of its corners' projections meets
+    the image, or a corner is not in front of the source."""
+    h = scenario.holder
+    r = 0.5 * h.cylinder_outer_diameter_m
+    corners = np.array([[x, y, z, 1.0] for x in (-r, r) for y in (-r, r) for z in (0.0, h.cylinder_height_m)])
+    lab = (np.asarray(lab_from_cylinder, float) @ corners.T).T[:, :3]
+    hom = np.hstack([lab, np.ones((8, 1))]) @ geometry.projection_matrix().T
+    if np.any(hom[:, 2] <= 0.0):
+        return True
+    cr = hom[:, :2] / hom[:, 2:3]
+    return bool(cr[:, 0].max() >= -0.5 and cr[:, 0].min() <= geometry.cols - 0.5
+                and cr[:, 1].max() >= -0.5 and cr[:, 1].min() <= geometry.rows - 0.5)
+
+
+def take_flats(detector, run_dir: Path, count: int, exposure_s: float, time_s: float = 0.0,
+               log: Callable[[str], None] = print) -> int:
+    """Take the flat fields ``0 .. count-1`` the run directory does not have yet
+    (``projections/flat_NNN.tif``) with ``detector.expose_flat``; returns how many were taken.
+    The caller makes sure nothing is in the beam. A detector that cannot take flats
+    (NotImplementedError) gets a log line and none."""
+    missing = [k for k in range(int(count)) if not (Path(run_dir) / flat_name(k)).exists()]
+    taken = 0
+    for k in missing:
+        try:
+            exp = detector.expose_flat(time_s, exposure_s, index=k)
+        except NotImplementedError as exc:
+            log(f"  no flat fields: {exc}")
+            break
+        write_projection(run_dir, k, exp.image, dict(flat=True, index=k, time_s=exp.time_s, binning=exp.binning,
+                                                    exposure_s=exp.exposure_s), name=flat_name(k))
+        taken += 1
+    return taken
+
+
+def _start_flats(scenario: Scenario, arm, detector, run_dir: Path, log: Callable[[str], None]) -> None:
+    """The flat fields at the start of imaging, if the holder is out of the beam where the
+    joint sensors say the arm is (at the home pose it is); otherwise none, said so."""
+    from hil.ik import ArmKinematics
+
+    try:
+        st = arm.read_state()
+        if holder_in_beam(scenario, detector.geometry, ArmKinematics(scenario).cylinder_pose(st.q)):
+            log("  no flat fields taken: the holder is in the beam at the start pose (they need an empty beam; "
+                "the reconstruction then assumes nominal counts)")
+            return
+        now = st.time_s
+    except Exception as exc:  # a flat field must never stop the run
+        log(f"  no flat fields taken: cannot tell where the holder is ({type(exc).__name__}: {exc})")
+        return
+    n = take_flats(detector, run_dir, scenario.detector.flats, scenario.run.exposure_s, now, log)
+    if n:
+        log(f"  {n} flat field(s) taken (nothing in the beam): {PROJECTIONS_DIR}/flat_NNN.tif")
+
+
 @contextmanager
 def imaging(scenario: Scenario, arm, run_dir: Path,
             log: Callable[[str], None] = print) -> Iterator[tuple[object, Optional[CalibrationPool]]]:
     """The run's X-ray detector (``drivers.factory.make_detector``; None for "none") and
     calibration pool (None without a detector or with ``calibration.enabled = false``);
-    saves the detector geometry into the run directory; closes both at the end."""
+    saves the detector geometry into the run directory and takes the ``detector.flats``
+    flat fields it does not have yet (now, before the arm moves, and only if the holder is out
+    of the beam there, as at the home pose); closes both at the end."""
     from drivers.factory import LOOPBACK, make_detector
 
     cfg = scenario.driver
@@ -273,6 +347,8 @@ def imaging(scenario: Scenario, arm, run_dir: Path,
                    f"in {pool.workers} worker process(es)" if pool.workers else "in the main process")
             log(f"X-ray detector: {scenario.detector.backend}, {g.cols} x {g.rows} px (binning "
                 f"{scenario.detector.binning}); calibration {how}")
+            if scenario.detector.flats:
+                _start_flats(scenario, arm, detector, run_dir, log)
         elif scenario.detector.backend == "none":
             log("X-ray detector: none (no images)")
         yield detector, pool

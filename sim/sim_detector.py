@@ -80,6 +80,10 @@ def path_lengths(geometry: ConeBeamGeometry, solids_lab: Sequence[phantom.Solid]
     return by
 
 
+#: Second seed word of the flat fields' noise (``default_rng([seed, FLAT_STREAM, index])``).
+FLAT_STREAM = 0xF1A7
+
+
 class SimDetector(Detector):
     """The simulated detector.
 
@@ -92,7 +96,8 @@ class SimDetector(Detector):
         photons: expected unattenuated counts per binned pixel at gain 1.
         gain_amplitude: flat-field gain map range 1 +- this (smooth, seeded).
         seed: seed of the gain map and of the noise (default ``scenario.seed``). The noise of
-            exposure ``index`` is drawn from ``default_rng([seed, index])``: reproducible.
+            exposure ``index`` is drawn from ``default_rng([seed, index])``, that of flat field
+            ``index`` from ``default_rng([seed, FLAT_STREAM, index])``: reproducible.
         noise: False gives noise-free images (expected counts rounded).
         solids: phantom solids in the cylinder frame (default ``phantom.solids``).
         mu_per_m: attenuation coefficients (default ``phantom.MU_PER_M``).
@@ -138,6 +143,14 @@ class SimDetector(Detector):
         rng = np.random.default_rng([self.seed, int(index)]) if self.noise else None
         return beer_lambert(lengths, self.mu_per_m, self.photons, self.gain, rng)
 
+    def render_flat(self, index: int = 0) -> np.ndarray:
+        """The uint16 flat-field image (nothing in the beam: photons x gain map) with the noise
+        of flat ``index``, drawn from ``default_rng([seed, FLAT_STREAM, index])``: a stream of its
+        own, so flats never repeat an exposure's noise."""
+        empty = {"pom": np.zeros((self._geometry.rows, self._geometry.cols))}
+        rng = np.random.default_rng([self.seed, FLAT_STREAM, int(index)]) if self.noise else None
+        return beer_lambert(empty, self.mu_per_m, self.photons, self.gain, rng)
+
     def expose(self, time_s: float, reported_pose: np.ndarray, exposure_s: float,
                index: Optional[int] = None) -> Exposure:
         if self._closed:
@@ -150,6 +163,15 @@ class SimDetector(Detector):
                         reported_pose=np.array(reported_pose, dtype=float), index=index,
                         metadata={"true_pose": true_pose, "photons": self.photons, "seed": self.seed,
                                   "noise": self.noise})
+
+    def expose_flat(self, time_s: float, exposure_s: float, index: int = 0) -> Exposure:
+        """A flat field: the same gain map and photons, no object, Poisson noise seeded by
+        (seed, FLAT_STREAM, index); see ``render_flat``. Does not advance the exposure index."""
+        if self._closed:
+            raise RuntimeError("SimDetector is closed")
+        return Exposure(image=self.render_flat(index), time_s=float(time_s), binning=self.binning,
+                        exposure_s=float(exposure_s), reported_pose=np.full((4, 4), np.nan), index=int(index),
+                        metadata={"flat": True, "photons": self.photons, "seed": self.seed, "noise": self.noise})
 
     def close(self) -> None:
         self._closed = True
