@@ -76,6 +76,29 @@ def end_state(hist: np.ndarray, dt: float = DT) -> tuple[np.ndarray, np.ndarray,
     return h2.copy(), (3.0 * h2 - 4.0 * h1 + h0) / (2.0 * dt), (h2 - 2.0 * h1 + h0) / dt ** 2
 
 
+def brake_profile(q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, limits, dt: float = DT) -> np.ndarray:
+    """(n, 7) positions, one per cycle, from the state (q rad, dq rad/s, ddq rad/s^2) to rest
+    within ``limits`` (``JointLimits``: dq_max, ddq_max, dddq_max) by Ruckig's velocity
+    interface; the last row is at rest."""
+    from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+    otg = Ruckig(7, dt)
+    inp, out = InputParameter(7), OutputParameter(7)
+    inp.control_interface = ControlInterface.Velocity
+    inp.current_position, inp.current_velocity = list(q), list(dq)
+    inp.current_acceleration = list(np.clip(ddq, -limits.ddq_max, limits.ddq_max))
+    inp.target_velocity, inp.target_acceleration = [0.0] * 7, [0.0] * 7
+    inp.max_velocity, inp.max_acceleration = list(limits.dq_max), list(limits.ddq_max)
+    inp.max_jerk = list(limits.dddq_max)
+    rows = []
+    res = Result.Working
+    while res == Result.Working and len(rows) < 20000:
+        res = otg.update(inp, out)
+        rows.append(list(out.new_position))
+        out.pass_to_input(inp)
+    return np.array(rows) if rows else np.asarray(q, dtype=float)[None, :]
+
+
 class CommandStream:
     """The command for each state of one motion: the reference rows, bridged back smoothly
     after the box has filled missing commands.

@@ -335,6 +335,13 @@ class DetectorConfig:
                         1.0, 1e7)
     gain_amplitude: float = _f(0.02, "", "sim: flat-field gain map range 1 +- this (smooth, seeded)", 0.0, 0.5)
     noise: bool = _f(True, "", "sim: Poisson noise on (false: expected counts, rounded)")
+    spectrum: str = _f("mono", "", "sim: mono (one effective energy, no beam hardening) or poly (a tungsten tube "
+                       "spectrum from SpekPy and attenuation from xraydb per energy bin: beam hardening)",
+                       choices=("mono", "poly"))
+    kvp: float = _f(45.0, "kV", "sim, poly: tube voltage (the paper: 45 kV)", 10.0, 300.0)
+    filter_al_mm: float = _f(1.0, "mm", "sim, poly: aluminium filtration added to the tube's 1 mm beryllium window",
+                             0.0, 50.0)
+    energy_bin_kev: float = _f(2.0, "keV", "sim, poly: width of the spectrum's energy bins", 0.1, 20.0)
     flats: int = _f(10, "", "flat-field images (nothing in the beam) taken at the start of imaging, "
                     "projections/flat_NNN.tif; the reconstruction divides by their mean (0: none, it then assumes "
                     "detector.photons with gain 1)", 0, 1000)

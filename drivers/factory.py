@@ -130,7 +130,39 @@ def make_detector(scenario: Scenario, arm=None):
                     f"detector.backend = 'sim' images the simulated arm's holder: it needs driver.arm = 'sim', or "
                     f"'franka' against the emulator on this machine (driver.host = {scenario.driver.host!r} is not "
                     f"loopback); with a real arm set detector.backend = 'none'")
-        from sim.sim_detector import SimDetector
+        from sim.sim_detector import SimDetector, scenario_spectrum
         return SimDetector(scenario, truth, binning=cfg.binning, photons=cfg.photons,
-                           gain_amplitude=cfg.gain_amplitude, noise=cfg.noise)
+                           gain_amplitude=cfg.gain_amplitude, noise=cfg.noise, spectrum=scenario_spectrum(scenario))
     raise ConfigurationError(f"detector.backend = {cfg.backend!r}: unknown detector backend, allowed: sim, none")
+
+
+def ground_truth(scenario: Scenario):
+    """The simulated phantom's attenuation as a function of points: ``mu(points_mm)`` takes
+    (n, 3) points in the SAMPLE frame (``hil.results``: the cylinder frame moved along its
+    axis to the sample centre), mm, and returns (n,) linear attenuation coefficients, 1/mm.
+    Monochromatic: the detector's coefficients; polychromatic (``detector.spectrum =
+    'poly'``): each material's at the spectrum's signal-weighted mean energy.
+
+    Raises:
+        ConfigurationError: the detector is not simulated (a real sample has no ground truth).
+    """
+    if scenario.detector.backend != "sim":
+        raise ConfigurationError(f"detector.backend = {scenario.detector.backend!r}: a ground truth exists only "
+                                 f"for the simulated detector (backend 'sim')")
+    import numpy as np
+
+    from drivers.robot_model import holder_frames
+    from sim import phantom
+    from sim.sim_detector import attenuation_coefficients
+
+    solids = phantom.solids(scenario.holder, scenario.sample)
+    mu = attenuation_coefficients(scenario)
+    frames = holder_frames(scenario.holder, scenario.sample)
+    cylinder_from_sample = np.linalg.inv(frames["cylinder"]) @ frames["sample_centre"]
+
+    def mu_at(points_mm) -> "np.ndarray":
+        p = np.asarray(points_mm, dtype=float).reshape(-1, 3) * 1e-3
+        p = p @ cylinder_from_sample[:3, :3].T + cylinder_from_sample[:3, 3]
+        return phantom.attenuation_at(solids, mu, p) * 1e-3
+
+    return mu_at

@@ -27,7 +27,7 @@ from typing import Optional
 import numpy as np
 
 from drivers.base import ArmDriver, ArmState, CollisionBehavior, MotionResult, RobotMode, StopCondition
-from drivers.command_stream import CommandStream, Headroom, box_history, end_state
+from drivers.command_stream import CommandStream, Headroom, box_history, brake_profile, end_state
 from drivers.config import Scenario
 from drivers.errors import (ERROR_NAMES, CommandRejected, CommunicationLost, ConfigurationError, ErrorFlags,
                             MotionAborted, RecoveryFailed, UserStopped)
@@ -116,27 +116,6 @@ class FrankaArmDriver(ArmDriver):
             return UserStopped(errors, t, cycle, None, msg)
         return MotionAborted(errors, t, cycle, None, msg)
 
-    def _brake_profile(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
-        """(n, 7) positions from (q, dq, ddq) to rest with Ruckig (velocity interface)."""
-        from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
-
-        otg = Ruckig(7, DT)
-        inp, out = InputParameter(7), OutputParameter(7)
-        inp.control_interface = ControlInterface.Velocity
-        inp.current_position, inp.current_velocity = list(q), list(dq)
-        inp.current_acceleration = list(np.clip(ddq, -self.limits.ddq_max, self.limits.ddq_max))
-        inp.target_velocity, inp.target_acceleration = [0.0] * 7, [0.0] * 7
-        inp.max_velocity = list(self.limits.dq_max)
-        inp.max_acceleration = list(self.limits.ddq_max)
-        inp.max_jerk = list(self.limits.dddq_max)
-        rows = []
-        res = Result.Working
-        while res == Result.Working and len(rows) < 20000:
-            res = otg.update(inp, out)
-            rows.append(list(out.new_position))
-            out.pass_to_input(inp)
-        return np.array(rows) if rows else q[None, :]
-
     # ------------------------------------------------------------------ the interface
     def read_state(self) -> ArmState:
         """The current state. Between motions the client's socket buffer fills with old
@@ -196,7 +175,7 @@ class FrankaArmDriver(ArmDriver):
                         reason = stop_condition(last)
                     if reason is not None:  # brake from what the box commands now
                         hist = box_history(s.q_d, s.dq_d, s.ddq_d)
-                        stream.retarget(self._brake_profile(*end_state(hist)), tick, hist)
+                        stream.retarget(brake_profile(*end_state(hist), self.limits), tick, hist)
                         braking = True
                 cmd, finished = stream.command(tick, s.q_d, s.dq_d, s.ddq_d)
                 jp = f.JointPositions(list(map(float, cmd)))

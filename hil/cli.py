@@ -73,6 +73,16 @@ def _parser() -> argparse.ArgumentParser:
                     help="output directory (default RUN_DIR/reconstruction-<method>-<geometry>)")
     rc.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a key of the run's scenario, e.g. --set reconstruction.hann_cut=0.5")
+    cm = sub.add_parser("compare", help="circular against spherical on one phantom: both acquisitions, the same "
+                                        "number of usable views, cg reconstructions, RMSE and line-profile "
+                                        "gradients against the ground truth")
+    scenario_args(cm, gui=False)
+    cm.add_argument("--runs", nargs=2, type=Path, default=None, metavar=("CIRCULAR_DIR", "SPHERICAL_DIR"),
+                    help="compare these two existing run directories instead of acquiring")
+    cm.add_argument("--views", type=int, default=0, metavar="N",
+                    help="usable views per run (default: the smaller run's count)")
+    cm.add_argument("--out", type=Path, default=None, metavar="DIR", help="output directory (default "
+                                                                           "runs/compare-<time>)")
     rb = sub.add_parser("reachability", help="the paper's reachability table in one command")
     scenario_args(rb, gui=False)
     rb.add_argument("--out", type=Path, default=Path("reachability"), help="output directory")
@@ -140,14 +150,7 @@ def _latest_run(scenario: Scenario) -> Path:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    import shutil
-
-    from drivers.factory import make_arm
-    from hil.acquisition import Acquisition, RunError, new_run_dir, write_scenario
-    from hil.projections import imaging
-    from hil.plan_store import plan_path
-    from hil.planner import plan_acquisition
-    from hil.results import write_run_report
+    from hil.acquisition import new_run_dir, write_scenario
 
     if args.resume:
         first = _load(args)
@@ -161,11 +164,27 @@ def _cmd_run(args: argparse.Namespace) -> int:
         scenario = _load(args)
         run_dir = new_run_dir(scenario)
         write_scenario(scenario, run_dir / "scenario.toml")
+    summary = _execute_run(scenario, run_dir, bool(args.resume))
+    return 0 if summary is not None and summary.complete else 1
+
+
+def _execute_run(scenario: Scenario, run_dir: Path, resume: bool = False):
+    """Plan (or load the cached plan), execute the acquisition into ``run_dir`` and write its
+    report; the RunSummary, or None if the run stopped (the report is written either way)."""
+    import shutil
+
+    from drivers.factory import make_arm
+    from hil.acquisition import Acquisition, RunError
+    from hil.projections import imaging
+    from hil.plan_store import plan_path
+    from hil.planner import plan_acquisition
+    from hil.results import write_run_report
+
     print(f"scenario {scenario.name!r}: {scenario.trajectory.kind} trajectory, {scenario.holder.gripper} gripper, "
           f"driver {scenario.driver.arm}, run directory {run_dir}")
     res = plan_acquisition(scenario)
     plan = res.plan
-    if args.resume and (run_dir / "plan.json").exists():
+    if resume and (run_dir / "plan.json").exists():
         from hil.plan_store import load_plan_file
         old = load_plan_file(run_dir / "plan.json")
         if (old.env_id, old.request_id) != (plan.env_id, plan.request_id):
@@ -180,13 +199,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         try:
             with imaging(scenario, arm, run_dir) as (detector, pool):
                 summary = Acquisition(scenario, plan, arm, run_dir, guard=guard, detector=detector,
-                                      pool=pool).run(resume=bool(args.resume))
+                                      pool=pool).run(resume=resume)
         except RunError as exc:
             if exc.exit_code == 2:
                 raise UsageError(str(exc)) from None
             print(f"run stopped: {exc}", file=sys.stderr)
             write_run_report(run_dir, scenario, plan)
-            return 1
+            return None
         finally:
             log = arm.event_log()
             if log:
@@ -197,7 +216,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(f"executed {summary.executed}/{summary.planned} planned way-points, {summary.failed} failed, "
           f"{summary.reflexes} reflex(es); wrote {run_dir}/ (journal.jsonl, plan.json, report.txt, stats.csv, "
           f"coverage.png, box.log)")
-    return 0 if summary.complete else 1
+    return summary
 
 
 def _make_guard(scenario: Scenario, arm):
@@ -258,6 +277,39 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    import time
+
+    from hil.acquisition import new_run_dir, write_scenario
+    from hil.compare import CompareError, compare_runs
+    from hil.reconstruction import ReconstructionError
+
+    scenario = _load(args)
+    if args.views < 0:
+        raise UsageError(f"--views {args.views}: must be >= 0 (0: the smaller run's usable views)")
+    if args.runs:
+        runs = {"circular": args.runs[0], "spherical": args.runs[1]}
+    else:
+        runs = {}
+        for kind in ("circular", "spherical"):
+            sc = load_scenario(args.config, tuple(args.overrides) + (f"trajectory.kind='{kind}'",))
+            run_dir = new_run_dir(sc)
+            write_scenario(sc, run_dir / "scenario.toml")
+            print(f"\n=== {kind} acquisition ===")
+            summary = _execute_run(sc, run_dir)
+            if summary is None or not summary.complete:
+                print(f"the {kind} run did not complete: no comparison", file=sys.stderr)
+                return 1
+            runs[kind] = run_dir
+    out = args.out or Path(scenario.run.output_dir) / f"compare-{time.strftime('%Y%m%d-%H%M%S')}"
+    print("\n=== reconstruction and comparison ===")
+    try:
+        compare_runs(runs, scenario, out, views=args.views)
+    except (CompareError, ReconstructionError) as exc:
+        raise UsageError(str(exc)) from None
+    return 0
+
+
 def _cmd_reachability(args: argparse.Namespace) -> int:
     from hil.reachability import sweep
 
@@ -299,7 +351,7 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "report": _cmd_report, "reconstruct": _cmd_reconstruct,
-            "reachability": _cmd_reachability,
+            "compare": _cmd_compare, "reachability": _cmd_reachability,
             "demo": _cmd_demo, "config": _cmd_config,
             "emulator": _cmd_emulator}
 

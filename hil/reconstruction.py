@@ -69,7 +69,7 @@ import math
 import os
 import resource
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -743,6 +743,13 @@ class Stack:
     views: tuple[ConeBeamGeometry, ...]
 
 
+def even_subset(count: int, keep: int) -> np.ndarray:
+    """``keep`` distinct indices of ``range(count)`` spread evenly, first and last included."""
+    if not 1 <= keep <= count:
+        raise ReconstructionError(f"cannot keep {keep} of {count} views: expected 1 to {count}")
+    return np.round(np.linspace(0, count - 1, keep)).astype(int)
+
+
 def resolve_method(method: str, trajectory: str) -> str:
     """``auto``: fdk for a circular trajectory, cg otherwise; fdk and cg as given."""
     if method == "auto":
@@ -864,7 +871,7 @@ def prepare(run: RunViews, binnings: Sequence[int], with_weights: bool, log: Log
 
 def reconstruct_run(run_dir: "str | Path", cfg: Optional[ReconstructionConfig] = None,
                     out_dir: "str | Path | None" = None, log: Log = print, progress: bool = True,
-                    overrides: Sequence[str] = ()) -> Reconstruction:
+                    overrides: Sequence[str] = (), max_views: int = 0) -> Reconstruction:
     """Reconstruct a run directory and write the volume, slices and summary.
 
     Args:
@@ -875,6 +882,8 @@ def reconstruct_run(run_dir: "str | Path", cfg: Optional[ReconstructionConfig] =
             ``slice_xy.png``, ``slice_xz.png``, ``slice_yz.png`` (the central planes),
             ``summary.json`` and ``geometry.xml`` (the RTK geometry used).
         overrides: ``key=value`` on the run's scenario (e.g. ``reconstruction.size=64``).
+        max_views: > 0: use at most this many usable views, spread evenly over the run's
+            order (``even_subset``); 0: all.
 
     Raises:
         ReconstructionError: missing or inconsistent input (exit code 2), RTK failed (1).
@@ -885,6 +894,12 @@ def reconstruct_run(run_dir: "str | Path", cfg: Optional[ReconstructionConfig] =
     cfg = cfg if cfg is not None else scenario.reconstruction
     method = resolve_method(cfg.method, scenario.trajectory.kind)
     run = load_run(run_dir, cfg.geometry, scenario)
+    usable = len(run.images)
+    if max_views < 0:
+        raise ReconstructionError(f"max_views = {max_views}: must be >= 0 (0: every usable view)")
+    if 0 < max_views < usable:
+        keep = even_subset(usable, max_views)
+        run = replace(run, images=tuple(run.images[i] for i in keep), views=tuple(run.views[i] for i in keep))
     grid = Grid.cube(cfg.size, cfg.spacing_mm)
     binning = int(cfg.binning) or auto_binning(run.views[0], cfg.spacing_mm)
     outer_grid = None
@@ -922,7 +937,7 @@ def reconstruct_run(run_dir: "str | Path", cfg: Optional[ReconstructionConfig] =
     summary = {
         "run_dir": str(run_dir), "method": method, "method_setting": cfg.method,
         "trajectory": scenario.trajectory.kind, "geometry": cfg.geometry, "geometry_source": run.geometry_source,
-        "views": len(run.images), "size_voxels": int(cfg.size), "spacing_mm": float(cfg.spacing_mm),
+        "views": len(run.images), "usable_views": usable, "size_voxels": int(cfg.size), "spacing_mm": float(cfg.spacing_mm),
         "origin_mm": list(grid.origin_mm), "frame": "sample frame of hil.results (z along the holder axis), mm; "
                                                     "array [z, y, x]; values 1/mm",
         "binning": binning, "threads": threads, **facts, **rec_facts, "notes": list(run.notes),

@@ -175,3 +175,36 @@ def solids(holder: HolderConfig, sample: SampleConfig) -> list[Solid]:
     for k, xs in enumerate((-0.008, 0.008)):
         out.append(_sphere((xs, ys, top + r), r, "steel", +1, f"screw head {k}"))
     return out
+
+
+def inside(solid: Solid, points: np.ndarray) -> np.ndarray:
+    """(n,) bool: which points (n, 3), in the solid's frame (m), lie inside ``solid``."""
+    p = np.asarray(points, dtype=float)
+    q = solid.params
+    if solid.kind == "sphere":
+        return np.sum((p - np.asarray(q["centre"], float)) ** 2, axis=1) <= float(q["radius"]) ** 2
+    if solid.kind == "box":
+        local = (p - np.asarray(q["centre"], float)) @ np.asarray(q["rotation"], float)
+        return np.all(np.abs(local) <= np.asarray(q["half_extents"], float), axis=1)
+    a = np.asarray(q["axis"], float)
+    a = a / np.linalg.norm(a)
+    d = p - np.asarray(q["base"], float)
+    t = d @ a
+    radial = np.sum(d * d, axis=1) - t * t
+    return (t >= 0.0) & (t <= float(q["height"])) & (radial <= float(q["radius"]) ** 2)
+
+
+def attenuation_at(solid_list: list[Solid], mu_per_m: dict[str, float], points: np.ndarray) -> np.ndarray:
+    """Ground truth: the linear attenuation coefficient (1/m) at points (n, 3) in the solids'
+    frame (m), summing every solid's signed contribution as the projector does (a hole is a
+    negative solid of the material it is cut from)."""
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    out = np.zeros(len(p))
+    for s in solid_list:
+        if s.material not in mu_per_m:
+            raise KeyError(f"no attenuation coefficient for material {s.material!r}; known: {sorted(mu_per_m)}")
+        lo, hi = s.bounding_points().min(axis=0), s.bounding_points().max(axis=0)
+        near = np.flatnonzero(np.all((p >= lo) & (p <= hi), axis=1))
+        if len(near):
+            out[near[inside(s, p[near])]] += s.sign * float(mu_per_m[s.material])
+    return out

@@ -12,7 +12,8 @@ import numpy as np
 from drivers.config import Scenario
 from drivers.detector import Detector, Exposure
 from sim import phantom
-from sim.xray import (ConeBeamGeometry, beer_lambert, box_path_length, cylinder_path_length, pixel_window,
+from sim.spectrum import Spectrum, tube_spectrum
+from sim.xray import (ConeBeamGeometry, beer_lambert, counts_to_image, box_path_length, cylinder_path_length, pixel_window,
                       sphere_chords_window)
 
 
@@ -80,6 +81,22 @@ def path_lengths(geometry: ConeBeamGeometry, solids_lab: Sequence[phantom.Solid]
     return by
 
 
+def scenario_spectrum(scenario: Scenario) -> Optional[Spectrum]:
+    """The source spectrum of ``scenario.detector`` (None: monochromatic)."""
+    d = scenario.detector
+    if d.spectrum == "mono":
+        return None
+    return tube_spectrum(d.kvp, d.filter_al_mm, d.energy_bin_kev)
+
+
+def attenuation_coefficients(scenario: Scenario) -> dict[str, float]:
+    """Ground-truth attenuation per material (1/m): monochromatic, the detector's own
+    (``phantom.MU_PER_M``); polychromatic, each material's at the spectrum's signal-weighted
+    mean energy (the beam before it hardens)."""
+    spec = scenario_spectrum(scenario)
+    return dict(phantom.MU_PER_M) if spec is None else spec.effective_mu_per_m()
+
+
 #: Second seed word of the flat fields' noise (``default_rng([seed, FLAT_STREAM, index])``).
 FLAT_STREAM = 0xF1A7
 
@@ -100,7 +117,9 @@ class SimDetector(Detector):
             ``index`` from ``default_rng([seed, FLAT_STREAM, index])``: reproducible.
         noise: False gives noise-free images (expected counts rounded).
         solids: phantom solids in the cylinder frame (default ``phantom.solids``).
-        mu_per_m: attenuation coefficients (default ``phantom.MU_PER_M``).
+        mu_per_m: attenuation coefficients (default ``phantom.MU_PER_M``), monochromatic.
+        spectrum: a polychromatic source (``sim.spectrum.tube_spectrum``): every image is then
+            the sum over its energy bins (beam hardening), and ``mu_per_m`` is not used.
 
     ``Exposure.metadata`` holds, SIMULATION ONLY (a real detector has none of these):
     ``true_pose`` (4x4 lab-from-cylinder used for the image), ``photons``, ``seed``,
@@ -110,7 +129,7 @@ class SimDetector(Detector):
     def __init__(self, scenario: Scenario, true_pose_source: Callable[[], np.ndarray], binning: int = 4,
                  photons: float = 20000.0, gain_amplitude: float = 0.02, seed: Optional[int] = None,
                  noise: bool = True, solids: Optional[Sequence[phantom.Solid]] = None,
-                 mu_per_m: Optional[Mapping[str, float]] = None):
+                 mu_per_m: Optional[Mapping[str, float]] = None, spectrum: Optional[Spectrum] = None):
         if not photons > 0:
             raise ValueError(f"photons must be > 0, got {photons}")
         self._geometry = ConeBeamGeometry.from_lab(scenario.lab, binning)
@@ -121,7 +140,8 @@ class SimDetector(Detector):
         self.true_pose_source = true_pose_source
         self.solids = list(phantom.solids(scenario.holder, scenario.sample) if solids is None else solids)
         self.mu_per_m = dict(phantom.MU_PER_M if mu_per_m is None else mu_per_m)
-        missing = {s.material for s in self.solids} - set(self.mu_per_m)
+        self.spectrum = spectrum
+        missing = {s.material for s in self.solids} - set(self.mu_per_m if spectrum is None else spectrum.mu_per_m)
         if missing:
             raise KeyError(f"no attenuation coefficient for {sorted(missing)}")
         self.gain = gain_map(self._geometry.rows, self._geometry.cols, self.seed, gain_amplitude)
@@ -141,6 +161,8 @@ class SimDetector(Detector):
         if not lengths:
             lengths = {"pom": np.zeros((self._geometry.rows, self._geometry.cols))}
         rng = np.random.default_rng([self.seed, int(index)]) if self.noise else None
+        if self.spectrum is not None:
+            return counts_to_image(self.photons * self.gain * self.spectrum.transmission(lengths), rng)
         return beer_lambert(lengths, self.mu_per_m, self.photons, self.gain, rng)
 
     def render_flat(self, index: int = 0) -> np.ndarray:

@@ -191,9 +191,11 @@ def beer_lambert(path_lengths_by_material: Mapping[str, np.ndarray], mu_per_m: M
     """uint16 detector image: I = photons * exp(-sum_i mu_i L_i) * gain (per pixel), then
     Poisson noise drawn from ``rng`` (no noise when ``rng`` is None: I is rounded to the
     nearest integer), clipped to [0, 65535]. Monochromatic: no beam hardening or scatter."""
-    counts = expected_counts(path_lengths_by_material, mu_per_m, photons, gain)
-    if rng is None:
-        img = np.rint(counts)
-    else:
-        img = rng.poisson(counts).astype(float)
+    return counts_to_image(expected_counts(path_lengths_by_material, mu_per_m, photons, gain), rng)
+
+
+def counts_to_image(counts: np.ndarray, rng: Optional[np.random.Generator] = None) -> np.ndarray:
+    """uint16 image of expected counts: Poisson noise drawn from ``rng`` (None: rounded),
+    clipped to [0, 65535]."""
+    img = np.rint(counts) if rng is None else rng.poisson(counts).astype(float)
     return np.clip(img, 0, np.iinfo(np.uint16).max).astype(np.uint16)

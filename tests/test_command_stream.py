@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.command_stream import CommandStream, Headroom, box_history, end_state
+from drivers.command_stream import CommandStream, Headroom, box_history, brake_profile, end_state
 from drivers.config import scenario_from_dict
 from drivers.robot_model import limits_for
 from hil.timing import time_path
@@ -41,7 +41,7 @@ def drive(seed: int, smooth: bool, p_late: float = 0.01, max_late: int = 9, stop
         tick, q_d, dq_d, ddq_d = box.cycle, f32(box.state().q_d), f32(box.dq), f32(box.ddq)
         if stop_at >= 0 and len(sent) == stop_at:
             hist = box_history(q_d, dq_d, ddq_d)
-            stream.retarget(_brake(*end_state(hist)), tick, hist)
+            stream.retarget(brake_profile(*end_state(hist), LIM.scaled(SPEED)), tick, hist)
         if smooth:
             u, finished = stream.command(tick, q_d, dq_d, ddq_d)
         else:  # jump back onto the reference
@@ -57,23 +57,6 @@ def drive(seed: int, smooth: bool, p_late: float = 0.01, max_late: int = 9, stop
             out = box.stream(u[None], finished=finished)
         if out.status != "running":
             return out, stream, ref, sent
-
-
-def _brake(p: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
-    from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
-
-    lim = LIM.scaled(SPEED)
-    otg, inp, out = Ruckig(7, 0.001), InputParameter(7), OutputParameter(7)
-    inp.control_interface = ControlInterface.Velocity
-    inp.current_position, inp.current_velocity, inp.current_acceleration = list(p), list(v), list(a)
-    inp.target_velocity, inp.target_acceleration = [0.0] * 7, [0.0] * 7
-    inp.max_velocity, inp.max_acceleration, inp.max_jerk = list(lim.dq_max), list(lim.ddq_max), list(lim.dddq_max)
-    rows, res = [], Result.Working
-    while res == Result.Working:
-        res = otg.update(inp, out)
-        rows.append(list(out.new_position))
-        out.pass_to_input(inp)
-    return np.array(rows)
 
 
 def test_without_gaps_the_commands_are_the_reference_rows_exactly():
