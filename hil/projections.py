@@ -217,7 +217,10 @@ class CalibrationPool:
             try:
                 self._pending[int(index)] = (self._pool.submit(_calibrate_file, path, pose), path, pose)
                 return
-            except BrokenProcessPool as exc:
+            except (BrokenProcessPool, OSError, ValueError, RuntimeError) as exc:
+                # a killed worker can also surface here as the executor failing to spawn its
+                # replacement (ValueError "bad value(s) in fds_to_keep", OSError) before it
+                # has noticed the pool is broken: either way the pool cannot be trusted
                 self._pool_broke(exc)
         self._done.append((int(index), _calibrate_file(path, pose, self._calibrator)))
 
