@@ -277,9 +277,18 @@ def quintic_motion(c: Client, delta, duration_s: float, velocity: bool = False,
     """Move by ``delta`` (rad, J1..J7) from the current position along a quintic (rest to
     rest, zero acceleration at both ends) in ``duration_s``, by the state's clock, with
     pylibfranka's readOnce/writeOnce loop; joint positions, or with ``velocity`` the
-    quintic's derivative as joint velocities. ``hook(tick)`` runs after every readOnce."""
+    quintic's derivative as joint velocities. ``hook(tick)`` runs after every readOnce.
+
+    Joint positions go through ``drivers.command_stream.CommandStream``, as our driver sends
+    them: a Python client on this VM now and then misses states, and re-joining the path
+    with a jump after the box bridged them would be a discontinuity reflex of the client's
+    making, which these tests of the emulator do not test (tests/test_command_stream.py
+    shows that the box does raise it)."""
+    from drivers.command_stream import CommandStream, Headroom
+    from drivers.robot_model import limits_for
+
     delta = np.asarray(delta, dtype=float)
-    q0 = target = None
+    q0 = target = stream = None
     t, n = 0.0, 0
     try:
         if velocity:
@@ -295,6 +304,9 @@ def quintic_motion(c: Client, delta, duration_s: float, velocity: bool = False,
             if q0 is None:
                 q0 = np.array(st.q)
                 target = q0 + delta
+                s_rows = np.minimum(np.arange(int(round(duration_s * 1000)) + 1) * 1e-3 / duration_s, 1.0)
+                path = q0 + delta * (s_rows ** 3 * (10 - 15 * s_rows + 6 * s_rows ** 2))[:, None]
+                stream = CommandStream(path, Headroom.of(limits_for("panda"), 0.5))
             t += dur.to_sec()
             if hook is not None:
                 hook(n)
@@ -304,7 +316,9 @@ def quintic_motion(c: Client, delta, duration_s: float, velocity: bool = False,
                 cmd = pl.JointVelocities(list(delta * 30 * s * s * (1 - s) ** 2 / duration_s if not done else
                                               np.zeros(7)))
             else:
-                cmd = pl.JointPositions(list(q0 + delta * s ** 3 * (10 - 15 * s + 6 * s * s)))
+                tick = int(round(st.time.to_sec() * 1000))
+                u, done = stream.command(tick, st.q_d, st.dq_d, st.ddq_d)
+                cmd = pl.JointPositions(list(u))
             cmd.motion_finished = done
             ctrl.writeOnce(cmd)
             if done:
@@ -388,7 +402,7 @@ def test_timed_joint_position_motion_reaches_its_target(client, idle_server):
     assert st.robot_mode == pl.RobotMode.Idle and not st.current_errors
     assert np.abs(np.array(st.q) - run.target).max() < 1e-5  # float32 state, see the module docstring
     assert np.abs(np.array(st.dq)).max() < 1e-9  # at rest
-    assert 2.0 <= run.box_time_s < 2.0 + 0.01  # the motion took 2 s of box time (the last tick crosses 2 s)
+    assert 2.0 - 1e-9 <= run.box_time_s < 2.0 + 0.01  # the motion took 2 s of box time
     assert st.control_command_success_rate > 0.95
     status = idle_server.status()
     assert status["motion_index"] == before + 1 and status["mode"] == "IDLE"
