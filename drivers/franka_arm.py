@@ -12,7 +12,8 @@ acceleration_discontinuity reflex on the box).
 
 A stop condition that fires, or ``stop()`` from another thread, ends the motion by braking:
 the driver streams a Ruckig profile from the box's commanded state (q_d, dq_d, ddq_d) to
-rest within the scaled limits, then sends motion_finished (so the arm always ends at rest on its own commands).
+rest within the scaled limits, then sends motion_finished (so the arm always ends at rest
+on its own commands).
 
 Units: rad, rad/s, s; frames: the robot base.
 """

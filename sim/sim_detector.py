@@ -13,8 +13,8 @@ from drivers.config import Scenario
 from drivers.detector import Detector, Exposure
 from sim import phantom
 from sim.spectrum import Spectrum, tube_spectrum
-from sim.xray import (ConeBeamGeometry, beer_lambert, counts_to_image, box_path_length, cylinder_path_length, pixel_window,
-                      sphere_chords_window)
+from sim.xray import (ConeBeamGeometry, beer_lambert, box_path_length, counts_to_image, cylinder_path_length,
+                      pixel_window, sphere_chords_window)
 
 
 def gain_map(rows: int, cols: int, seed: int, amplitude: float = 0.02, terms: int = 6) -> np.ndarray:
