@@ -78,14 +78,11 @@ class CompareError(Exception):
 # ---------------------------------------------------------------------------------------
 # ground truth and metrics
 
-def grid_points_mm(n: int, spacing_mm: float, supersample: int = 1) -> np.ndarray:
-    """Points (n^3 * k^3, 3) (x, y, z) mm of the cubic grid centred on the origin, k = supersample
-    points per axis inside each voxel, in the volume's [z, y, x] order (k fastest)."""
-    k = int(supersample)
+def _sub_axis_mm(n: int, spacing_mm: float, k: int) -> np.ndarray:
+    """(n, k) sample positions (mm) along one axis of the cubic grid centred on the origin:
+    k points spread evenly inside each of the n voxels."""
     sub = (np.arange(k) + 0.5) / k - 0.5
-    axis = (np.arange(n) - 0.5 * (n - 1))[:, None] * spacing_mm + sub[None, :] * spacing_mm  # (n, k)
-    z, y, x = np.meshgrid(axis.ravel(), axis.ravel(), axis.ravel(), indexing="ij")
-    return np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    return (np.arange(n) - 0.5 * (n - 1))[:, None] * spacing_mm + sub[None, :] * spacing_mm
 
 
 def truth_volume(mu_at: Callable[[np.ndarray], np.ndarray], n: int, spacing_mm: float,
@@ -93,10 +90,12 @@ def truth_volume(mu_at: Callable[[np.ndarray], np.ndarray], n: int, spacing_mm: 
     """The ground truth on the grid, [z, y, x] float32 1/mm, each voxel the mean of
     ``supersample``^3 point samples (partial volumes at edges)."""
     k = int(supersample)
+    axis = _sub_axis_mm(n, spacing_mm, k)
+    flat = axis.ravel()
     out = np.empty((n, n, n), np.float32)
-    for iz in range(n):  # one slab at a time keeps the point arrays small
-        pts = grid_points_mm(n, spacing_mm, k).reshape(n, k, n, k, n, k, 3)[iz]
-        vals = mu_at(pts.reshape(-1, 3)).reshape(k, n, k, n, k)
+    for iz in range(n):  # one slab of voxels at a time keeps the point arrays small
+        z, y, x = np.meshgrid(axis[iz], flat, flat, indexing="ij")
+        vals = mu_at(np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)).reshape(k, n, k, n, k)
         out[iz] = vals.mean(axis=(0, 2, 4))
     return out
 

@@ -203,7 +203,8 @@ def attenuation_at(solid_list: list[Solid], mu_per_m: dict[str, float], points: 
     for s in solid_list:
         if s.material not in mu_per_m:
             raise KeyError(f"no attenuation coefficient for material {s.material!r}; known: {sorted(mu_per_m)}")
-        lo, hi = s.bounding_points().min(axis=0), s.bounding_points().max(axis=0)
+        corners = s.bounding_points()
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
         near = np.flatnonzero(np.all((p >= lo) & (p <= hi), axis=1))
         if len(near):
             out[near[inside(s, p[near])]] += s.sign * float(mu_per_m[s.material])
