@@ -8,7 +8,6 @@ interrupted segment from where the arm now is, and completes the remainder.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -54,8 +53,11 @@ def run_demo(scenario: Scenario, arm: ArmDriver, out: Callable[[str], None] = pr
             except MotionAborted as exc:
                 reflexes.append(f"segment {i + 1}: {exc.errors}")
                 out(f"  reflex: {exc}")
+                # where the arm came to rest, from its state: every driver has one, while the
+                # exception's cycle log is the sim box's only (the franka driver gives None)
+                rest = arm.read_state().q
                 arm.automatic_error_recovery()
-                off = np.abs(arm.read_state().q - exc.log.q_c[-1]).max() if len(exc.log) else math.nan
+                off = float(np.abs(arm.read_state().q - rest).max())
                 out(f"  recovered; the arm is {off:.4f} rad (largest joint) from where it came to rest")
                 continue
             motion_time += traj.duration_s
