@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -32,13 +33,36 @@ class ConfigError(ValueError):
 
 
 def _f(default: Any, unit: str, doc: str, lo: Optional[float] = None, hi: Optional[float] = None,
-       lo_open: bool = False, choices: Optional[tuple] = None, length: Optional[int] = None) -> Any:
-    """A config field with its unit, meaning and allowed range (closed unless lo_open)."""
+       lo_open: bool = False, choices: Optional[tuple] = None, length: Optional[int] = None,
+       check: Optional[typing.Callable[[Any], Optional[str]]] = None) -> Any:
+    """A config field with its unit, meaning and allowed range (closed unless lo_open).
+
+    ``check`` (strings only): a validator run in the per-key pass, for names that are not a
+    fixed ``choices`` tuple of this module; it returns why the value is not allowed, or None.
+    """
     meta = {"unit": unit, "doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices,
-            "length": length}
+            "length": length, "check": check}
     if isinstance(default, (list, tuple)):
         return field(default=tuple(default), metadata=meta)
     return field(default=default, metadata=meta)
+
+
+def _arm_driver_problem(name: str) -> Optional[str]:
+    """Why ``name`` is no arm driver the factory knows (``ARM_DRIVERS``), or None."""
+    if name in ARM_DRIVERS:
+        return None
+    return f"unknown arm driver, allowed: {', '.join(ARM_DRIVERS)}"
+
+
+def _reflex_problem(name: str) -> Optional[str]:
+    """Why ``name`` is not an error flag name of the box (``drivers.errors.ERROR_NAMES``), or None."""
+    from drivers.errors import ERROR_INDEX, ERROR_NAMES
+
+    if name in ERROR_INDEX:
+        return None
+    close = difflib.get_close_matches(name, ERROR_NAMES, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return f"not an error flag name of the box{hint}, allowed: {', '.join(ERROR_NAMES)}"
 
 
 @dataclass(frozen=True)
@@ -109,7 +133,7 @@ class RobotConfig:
 @dataclass(frozen=True)
 class DriverConfig:
     arm: str = _f("sim", "", "arm driver by name: sim (in-process emulated box) or franka (pylibfranka)",
-                  choices=None)
+                  check=_arm_driver_problem)
     host: str = _f("127.0.0.1", "", "controller box address (franka driver)")
     realtime: str = _f("enforce", "", "franka driver: enforce (a real robot: needs a real-time kernel) or ignore "
                        "(the emulator on a normal kernel)", choices=("enforce", "ignore"))
@@ -178,7 +202,8 @@ class FaultConfig:
     at_s: float = _f(-1.0, "s", "box time of the fault (-1: use motion/after_s)", -1.0, 1e7)
     motion: int = _f(-1, "", "0-based index of the motion the fault happens in (-1: use at_s)", -1, 10**7)
     after_s: float = _f(0.0, "s", "time into that motion: the fault hits the command due then", 0.0, 1e5)
-    reflex: str = _f("cartesian_reflex", "", "reflex kind: an error flag name (kind=reflex)")
+    reflex: str = _f("cartesian_reflex", "", "reflex kind: an error flag name (kind=reflex)",
+                     check=_reflex_problem)
     cycles: int = _f(0, "cycles", "commands lost (kind=lost_commands)", 0, 10**6)
     joint: int = _f(1, "", "joint 1..7 (kind=joint_offset)", 1, 7)
     offset_rad: float = _f(0.0, "rad", "joint offset added to the measured position (kind=joint_offset)",
@@ -555,6 +580,10 @@ def _convert(key: str, value: Any, hint: Any, f: dataclasses.Field, problems: li
         if choices and value not in choices:
             problems.append(f"{key} = {value!r}: not allowed, expected {_expected(f, hint)}")
             return None
+        why = f.metadata["check"](value) if f.metadata.get("check") else None
+        if why:
+            problems.append(f"{key} = {value!r}: {why}")
+            return None
         return value
     if hint == _FLOATS:
         n = f.metadata.get("length")
@@ -695,8 +724,10 @@ def scenario_from_dict(data: dict, overrides: tuple[str, ...] = (), source: str 
             problems.extend(exc.problems)
     n_override = len(problems)
     scenario = _build(Scenario, data, "", problems)
-    if len(problems) == n_override:  # cross-field checks only on values that are each valid
-        problems.extend(check_geometry(scenario))
+    # cross-field checks run too, but none on a key whose own value was bad (the scenario
+    # holds its default then): every per-key problem names its key first
+    bad = frozenset(_problem_key(p) for p in problems[n_override:])
+    problems.extend(check_geometry(scenario, bad))
     if problems:
         raise ConfigError(problems, source)
     return scenario
@@ -714,8 +745,51 @@ def load_scenario(path: "str | Path", overrides: tuple[str, ...] = ()) -> Scenar
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError([f"{path}: not valid TOML: {exc}"], str(path)) from None
+        raise ConfigError([_duplicate_key_problem(path, text, exc) or f"{path}: not valid TOML: {exc}"],
+                          str(path)) from None
     return scenario_from_dict(data, overrides, str(path))
+
+
+_HEADER = re.compile(r"""^\s*(\[\[?)\s*([A-Za-z0-9_\-."' ]+?)\s*\]\]?\s*(#.*)?$""")
+_KEY = re.compile(r"""^\s*([A-Za-z0-9_\-."' ]+?)\s*=""")
+
+
+def _dotted(key: str) -> str:
+    """A TOML key as written (``a . "b"``) in our dotted form (``a.b``)."""
+    return ".".join(part.strip().strip("\"'") for part in key.split("."))
+
+
+def _duplicate_key_problem(path: Path, text: str, exc: tomllib.TOMLDecodeError) -> Optional[str]:
+    """``file:line: key 'lab.x' defined twice ...`` for tomllib's "Cannot overwrite a value (at
+    line N, ...)", which does not say which key; None for any other TOML error."""
+    m = re.search(r"Cannot overwrite a value \(at line (\d+), column \d+\)", str(exc))
+    lines = text.splitlines()
+    if not m or not 1 <= int(m.group(1)) <= len(lines):
+        return None
+    n = int(m.group(1))
+    table, seen, entries = "", {}, {}  # seen: full key -> the line it was first set on
+    for i, line in enumerate(lines[:n], start=1):
+        h, k = _HEADER.match(line), _KEY.match(line)
+        if h:
+            name = _dotted(h.group(2))
+            if h.group(1) == "[[":  # an array of tables: each [[faults]] header starts entry k
+                entries[name] = entries.get(name, -1) + 1
+                table = f"{name}[{entries[name]}]"
+            else:
+                table = name
+            full = name
+        elif k:
+            full = f"{table}.{_dotted(k.group(1))}" if table else _dotted(k.group(1))
+        else:
+            continue
+        if i == n:
+            break
+        seen.setdefault(full, i)
+    else:  # line n is no key or table header (inside a multi-line value): say what tomllib says
+        return None
+    first = seen.get(full)
+    where = f" (first at line {first})" if first is not None else ""
+    return f"{path}:{n}: key '{full}' defined twice{where}; TOML allows a key once per table: keep one of them"
 
 
 def _deep_copy(d: Any) -> Any:
@@ -729,69 +803,100 @@ def _deep_copy(d: Any) -> Any:
 # ---------------------------------------------------------------------------------------
 # cross-field checks (impossible geometry)
 
-def check_geometry(s: Scenario) -> list[str]:
-    """Problems no single key shows: geometry that cannot be built or reached, unknown names.
+def _problem_key(problem: str) -> str:
+    """The key a per-key problem names first ("lab.robot_base_xyz_m[2] = ...", "faults[0]: ...")."""
+    return problem.split(" ", 1)[0].rstrip(":")
+
+
+def _key_parts(key: str) -> list[str]:
+    return key.replace("]", "").replace("[", ".").split(".")
+
+
+def _overlaps(bad: "frozenset[str] | set[str]", *keys: str) -> bool:
+    """True if a bad key is one of ``keys``, inside one (an element, a section's key) or
+    contains one (a whole section or list)."""
+    for b in bad:
+        pb = _key_parts(b)
+        for k in keys:
+            pk = _key_parts(k)
+            n = min(len(pb), len(pk))
+            if pb[:n] == pk[:n]:
+                return True
+    return False
+
+
+def check_geometry(s: Scenario, bad: "frozenset[str] | set[str]" = frozenset()) -> list[str]:
+    """Problems no single key shows: geometry that cannot be built or reached, unknown names,
+    a home pose outside the joint limits.
 
     Independent checks all run, so every problem is reported at once; only the reach check is
     skipped while the holder or sample itself is impossible (its flange distance would be moot).
+    ``bad``: keys whose own value was invalid (``s`` holds the default there); the checks that
+    read one of them are skipped, so they report nothing about a value the user did not give.
     """
-    from drivers.errors import ERROR_INDEX, ERROR_NAMES
-    from drivers.robot_model import ARM_REACH_M, holder_frames  # local: robot_model imports config
+    from drivers.robot_model import ARM_REACH_M, holder_frames, limits_for  # local: robot_model imports config
 
     p: list[str] = []
     h, smp, lab = s.holder, s.sample, s.lab
 
+    def ok(*keys: str) -> bool:
+        return not _overlaps(bad, *keys)
+
     # the holder and the sample in it
-    r_in, r_out, r_s = h.cylinder_inner_diameter_m / 2, h.cylinder_outer_diameter_m / 2, h.sphere_diameter_m / 2
-    if h.cylinder_inner_diameter_m >= h.cylinder_outer_diameter_m:
-        p.append(f"holder.cylinder_inner_diameter_m = {h.cylinder_inner_diameter_m}: must be smaller than "
-                 f"holder.cylinder_outer_diameter_m = {h.cylinder_outer_diameter_m}, allowed "
-                 f"< {h.cylinder_outer_diameter_m} m")
-    elif not (r_in + r_s <= h.helix_radius_m <= r_out - r_s):  # (no wall at all: reported above)
-        p.append(f"holder.helix_radius_m = {h.helix_radius_m}: the spheres must sit in the cylinder wall, allowed "
-                 f"[{r_in + r_s:.4f}, {r_out - r_s:.4f}] m for the given diameters")
-    if h.helix_z_end_m <= h.helix_z_start_m:
-        p.append(f"holder.helix_z_end_m = {h.helix_z_end_m}: must be above holder.helix_z_start_m = {h.helix_z_start_m}")
-    if h.helix_z_start_m < r_s:
-        p.append(f"holder.helix_z_start_m = {h.helix_z_start_m}: the first sphere sticks out of the cylinder bottom, "
-                 f"allowed heights [{r_s:.4f}, {h.cylinder_height_m - r_s:.4f}] m")
-    if h.helix_z_end_m + r_s > h.cylinder_height_m:
-        p.append(f"holder.helix_z_end_m = {h.helix_z_end_m}: the last sphere sticks out of the cylinder top "
-                 f"(holder.cylinder_height_m = {h.cylinder_height_m}), allowed heights "
-                 f"[{r_s:.4f}, {h.cylinder_height_m - r_s:.4f}] m")
-    top = smp.plate_height_m + smp.size_m[2]
-    if smp.plate_height_m < smp.plate_thickness_m:
-        p.append(f"sample.plate_height_m = {smp.plate_height_m}: must be at least the plate thickness "
-                 f"sample.plate_thickness_m = {smp.plate_thickness_m} m")
-    if top > h.cylinder_height_m:
-        p.append(f"sample.size_m[2] = {smp.size_m[2]}: the sample on the plate at {smp.plate_height_m} m ends at "
-                 f"{top:.4f} m, above the cylinder top at holder.cylinder_height_m = {h.cylinder_height_m} m; "
-                 f"allowed at most {h.cylinder_height_m - smp.plate_height_m:.4f} m")
-    half_diag = 0.5 * math.hypot(smp.size_m[0], smp.size_m[1])
-    if half_diag > r_in:
-        p.append(f"sample.size_m = {list(smp.size_m)}: the sample footprint (diagonal {2 * half_diag:.4f} m) does "
-                 f"not fit the bore, holder.cylinder_inner_diameter_m = {h.cylinder_inner_diameter_m} m; "
-                 f"allowed a diagonal of at most the bore")
-    holder_ok = not p
+    holder_ok = False
+    if ok("holder", "sample"):
+        n0 = len(p)
+        r_in, r_out, r_s = h.cylinder_inner_diameter_m / 2, h.cylinder_outer_diameter_m / 2, h.sphere_diameter_m / 2
+        if h.cylinder_inner_diameter_m >= h.cylinder_outer_diameter_m:
+            p.append(f"holder.cylinder_inner_diameter_m = {h.cylinder_inner_diameter_m}: must be smaller than "
+                     f"holder.cylinder_outer_diameter_m = {h.cylinder_outer_diameter_m}, allowed "
+                     f"< {h.cylinder_outer_diameter_m} m")
+        elif not (r_in + r_s <= h.helix_radius_m <= r_out - r_s):  # (no wall at all: reported above)
+            p.append(f"holder.helix_radius_m = {h.helix_radius_m}: the spheres must sit in the cylinder wall, allowed "
+                     f"[{r_in + r_s:.4f}, {r_out - r_s:.4f}] m for the given diameters")
+        if h.helix_z_end_m <= h.helix_z_start_m:
+            p.append(f"holder.helix_z_end_m = {h.helix_z_end_m}: must be above holder.helix_z_start_m = {h.helix_z_start_m}")
+        if h.helix_z_start_m < r_s:
+            p.append(f"holder.helix_z_start_m = {h.helix_z_start_m}: the first sphere sticks out of the cylinder bottom, "
+                     f"allowed heights [{r_s:.4f}, {h.cylinder_height_m - r_s:.4f}] m")
+        if h.helix_z_end_m + r_s > h.cylinder_height_m:
+            p.append(f"holder.helix_z_end_m = {h.helix_z_end_m}: the last sphere sticks out of the cylinder top "
+                     f"(holder.cylinder_height_m = {h.cylinder_height_m}), allowed heights "
+                     f"[{r_s:.4f}, {h.cylinder_height_m - r_s:.4f}] m")
+        top = smp.plate_height_m + smp.size_m[2]
+        if smp.plate_height_m < smp.plate_thickness_m:
+            p.append(f"sample.plate_height_m = {smp.plate_height_m}: must be at least the plate thickness "
+                     f"sample.plate_thickness_m = {smp.plate_thickness_m} m")
+        if top > h.cylinder_height_m:
+            p.append(f"sample.size_m[2] = {smp.size_m[2]}: the sample on the plate at {smp.plate_height_m} m ends at "
+                     f"{top:.4f} m, above the cylinder top at holder.cylinder_height_m = {h.cylinder_height_m} m; "
+                     f"allowed at most {h.cylinder_height_m - smp.plate_height_m:.4f} m")
+        half_diag = 0.5 * math.hypot(smp.size_m[0], smp.size_m[1])
+        if half_diag > r_in:
+            p.append(f"sample.size_m = {list(smp.size_m)}: the sample footprint (diagonal {2 * half_diag:.4f} m) does "
+                     f"not fit the bore, holder.cylinder_inner_diameter_m = {h.cylinder_inner_diameter_m} m; "
+                     f"allowed a diagonal of at most the bore")
+        holder_ok = len(p) == n0
 
     # the robot base on the table
     base = lab.robot_base_xyz_m
-    if abs(base[2] - lab.table_top_z_m) > 1e-6:
+    tx, ty = lab.table_centre_xy_m
+    if ok("lab.robot_base_xyz_m", "lab.table_top_z_m") and abs(base[2] - lab.table_top_z_m) > 1e-6:
         p.append(f"lab.robot_base_xyz_m[2] = {base[2]}: the base must stand on the table, "
                  f"allowed only lab.table_top_z_m = {lab.table_top_z_m}")
-    tx, ty = lab.table_centre_xy_m
-    if abs(base[0] - tx) > lab.table_size_m[0] / 2 or abs(base[1] - ty) > lab.table_size_m[1] / 2:
+    if ok("lab.robot_base_xyz_m", "lab.table_centre_xy_m", "lab.table_size_m") and (
+            abs(base[0] - tx) > lab.table_size_m[0] / 2 or abs(base[1] - ty) > lab.table_size_m[1] / 2):
         p.append(f"lab.robot_base_xyz_m = {list(base)}: the base is off the table, allowed x in "
                  f"[{tx - lab.table_size_m[0] / 2:.3f}, {tx + lab.table_size_m[0] / 2:.3f}] m and y in "
                  f"[{ty - lab.table_size_m[1] / 2:.3f}, {ty + lab.table_size_m[1] / 2:.3f}] m "
                  f"(lab.table_centre_xy_m = {list(lab.table_centre_xy_m)}, "
                  f"lab.table_size_m = {list(lab.table_size_m)})")
-    if lab.table_top_z_m >= 0.0:
+    if ok("lab.table_top_z_m") and lab.table_top_z_m >= 0.0:
         p.append(f"lab.table_top_z_m = {lab.table_top_z_m}: the table must be below the isocentre, allowed < 0 m (z=0)")
 
     # reach: the sample centre sits at the isocentre; the flange is a fixed distance from it,
     # and the flange can be at most ARM_REACH_M from the shoulder (joint 2).
-    if holder_ok:
+    if holder_ok and ok("lab.robot_base_xyz_m"):
         d_flange = float(math.dist((0, 0, 0), holder_frames(s.holder, s.sample)["sample_centre"][:3, 3]))
         shoulder = (base[0], base[1], base[2] + 0.333)
         d = math.dist(shoulder, (0.0, 0.0, 0.0))
@@ -815,60 +920,73 @@ def check_geometry(s: Scenario) -> list[str]:
                   ("table", (tx - lab.table_size_m[0] / 2, tx + lab.table_size_m[0] / 2,
                              ty - lab.table_size_m[1] / 2, ty + lab.table_size_m[1] / 2)),
                   ("robot base", (base[0], base[0], base[1], base[1])))
-    for name, (a0, a1, b0, b1) in footprints:
-        if a0 < x0 - 1e-9 or a1 > x1 + 1e-9 or b0 < y0 - 1e-9 or b1 > y1 + 1e-9:
-            where = f"({a0:.3f}, {b0:.3f})" if (a0, b0) == (a1, b1) else \
-                f"(x {a0:.3f}..{a1:.3f}, y {b0:.3f}..{b1:.3f})"
-            p.append(f"lab.hutch_size_m = {list(lab.hutch_size_m)}: the {name} at {where} m is outside the hutch "
-                     f"centred at lab.hutch_centre_xy_m = {list(lab.hutch_centre_xy_m)}, which spans "
-                     f"x {x0:.3f}..{x1:.3f}, y {y0:.3f}..{y1:.3f} m")
-    table_bottom = lab.table_top_z_m - lab.table_size_m[2]
-    if lab.hutch_floor_z_m >= table_bottom:
-        p.append(f"lab.hutch_floor_z_m = {lab.hutch_floor_z_m}: must be below the table bottom at "
-                 f"z = {table_bottom:.3f} m (lab.table_top_z_m - lab.table_size_m[2])")
-    ceiling = lab.hutch_floor_z_m + hsz
-    for name, half_h in (("source housing", ssz / 2), ("detector housing", det_h / 2)):
-        if half_h > ceiling or -half_h < lab.hutch_floor_z_m:
-            p.append(f"lab.hutch_size_m[2] = {hsz}: the {name} (z {-half_h:.3f}..{half_h:.3f} m) does not fit "
-                     f"between the hutch floor at lab.hutch_floor_z_m = {lab.hutch_floor_z_m} m and the "
-                     f"ceiling at z = {ceiling:.3f} m")
+    if ok("lab"):
+        for name, (a0, a1, b0, b1) in footprints:
+            if a0 < x0 - 1e-9 or a1 > x1 + 1e-9 or b0 < y0 - 1e-9 or b1 > y1 + 1e-9:
+                where = f"({a0:.3f}, {b0:.3f})" if (a0, b0) == (a1, b1) else \
+                    f"(x {a0:.3f}..{a1:.3f}, y {b0:.3f}..{b1:.3f})"
+                p.append(f"lab.hutch_size_m = {list(lab.hutch_size_m)}: the {name} at {where} m is outside the hutch "
+                         f"centred at lab.hutch_centre_xy_m = {list(lab.hutch_centre_xy_m)}, which spans "
+                         f"x {x0:.3f}..{x1:.3f}, y {y0:.3f}..{y1:.3f} m")
+        table_bottom = lab.table_top_z_m - lab.table_size_m[2]
+        if lab.hutch_floor_z_m >= table_bottom:
+            p.append(f"lab.hutch_floor_z_m = {lab.hutch_floor_z_m}: must be below the table bottom at "
+                     f"z = {table_bottom:.3f} m (lab.table_top_z_m - lab.table_size_m[2])")
+        ceiling = lab.hutch_floor_z_m + hsz
+        for name, half_h in (("source housing", ssz / 2), ("detector housing", det_h / 2)):
+            if half_h > ceiling or -half_h < lab.hutch_floor_z_m:
+                p.append(f"lab.hutch_size_m[2] = {hsz}: the {name} (z {-half_h:.3f}..{half_h:.3f} m) does not fit "
+                         f"between the hutch floor at lab.hutch_floor_z_m = {lab.hutch_floor_z_m} m and the "
+                         f"ceiling at z = {ceiling:.3f} m")
 
-    # names
+    # the robot's home pose within the official joint limits of its model
+    if ok("robot.model", "robot.home_deg"):
+        lim = limits_for(s.robot.model)
+        for k, v in enumerate(s.robot.home_deg):
+            lo, hi = float(lim.q_min[k]), float(lim.q_max[k])
+            if not lo - 1e-9 <= math.radians(v) <= hi + 1e-9:
+                p.append(f"robot.home_deg[{k}] = {v:g}: joint {k + 1} is outside the {s.robot.model}'s joint "
+                         f"limits, allowed [{math.degrees(lo):.2f}, {math.degrees(hi):.2f}] deg "
+                         f"([{lo:.4f}, {hi:.4f}] rad, robot.model = {s.robot.model!r})")
+
+    # the depth cameras and the monitor's workspace
     cam = s.cameras
-    if len(cam.positions_m) != len(cam.look_at_m):
+    cams_ok = ok("cameras")
+    if cams_ok and len(cam.positions_m) != len(cam.look_at_m):
         p.append(f"cameras.look_at_m: {len(cam.look_at_m)} rows, but cameras.positions_m has {len(cam.positions_m)}; "
                  f"give one look-at point per camera")
-    for k, (pos, at) in enumerate(zip(cam.positions_m, cam.look_at_m)):
-        if math.dist(pos, at) < 1e-3:
+    for k, (pos, at) in enumerate(zip(cam.positions_m, cam.look_at_m, strict=False)):  # (lengths: above)
+        if cams_ok and math.dist(pos, at) < 1e-3:
             p.append(f"cameras.look_at_m[{k}] = {list(at)}: the camera cannot look at its own position")
-    for k, pos in enumerate(cam.positions_m):
+    for k, pos in enumerate(cam.positions_m if cams_ok and ok("lab") else ()):
         if (abs(pos[0] - hx) > lab.hutch_size_m[0] / 2 or abs(pos[1] - hy) > lab.hutch_size_m[1] / 2
                 or not lab.hutch_floor_z_m < pos[2] < lab.hutch_floor_z_m + lab.hutch_size_m[2]):
             p.append(f"cameras.positions_m[{k}] = {list(pos)}: outside the hutch (centre {list(lab.hutch_centre_xy_m)}, "
                      f"size {list(lab.hutch_size_m)}, floor {lab.hutch_floor_z_m} m)")
-    if cam.serials and len(cam.serials) != len(cam.positions_m):
+    if cams_ok and cam.serials and len(cam.serials) != len(cam.positions_m):
         p.append(f"cameras.serials = {list(cam.serials)}: give one serial per camera ({len(cam.positions_m)})")
-    if cam.min_range_m >= cam.max_range_m:
+    if cams_ok and cam.min_range_m >= cam.max_range_m:
         p.append(f"cameras.min_range_m = {cam.min_range_m}: must be below cameras.max_range_m = {cam.max_range_m}")
     mon = s.monitor
-    if any(a >= b for a, b in zip(mon.workspace_min_m, mon.workspace_max_m)):
+    if ok("monitor.workspace_min_m", "monitor.workspace_max_m") and any(
+            a >= b for a, b in zip(mon.workspace_min_m, mon.workspace_max_m, strict=False)):
         p.append(f"monitor.workspace_min_m = {list(mon.workspace_min_m)}: must be below monitor.workspace_max_m = "
                  f"{list(mon.workspace_max_m)} on every axis")
-    if s.driver.arm not in ARM_DRIVERS:
-        p.append(f"driver.arm = {s.driver.arm!r}: unknown arm driver, allowed: {', '.join(ARM_DRIVERS)}")
-    for i, fc in enumerate(s.faults):
+    # names (checked per key on loading; here again for a Scenario built in code)
+    why = _arm_driver_problem(s.driver.arm) if ok("driver.arm") else None
+    if why:
+        p.append(f"driver.arm = {s.driver.arm!r}: {why}")
+    for i, fc in enumerate(s.faults):  # (a bad entry: its keys are in ``bad``)
         key = f"faults[{i}]"
-        if (fc.at_s < 0) == (fc.motion < 0):
+        if ok(f"{key}.at_s", f"{key}.motion") and (fc.at_s < 0) == (fc.motion < 0):
             p.append(f"{key}: give exactly one trigger, at_s >= 0 or motion >= 0 (got at_s={fc.at_s}, "
                      f"motion={fc.motion}; -1 means not set)")
-        if -1.0 < fc.at_s < 0.0:
+        if ok(f"{key}.at_s") and -1.0 < fc.at_s < 0.0:
             p.append(f"{key}.at_s = {fc.at_s}: allowed -1 (not set) or a box time >= 0 s")
-        if fc.reflex not in ERROR_INDEX:
-            close = difflib.get_close_matches(fc.reflex, ERROR_NAMES, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            p.append(f"{key}.reflex = {fc.reflex!r}: not an error flag name of the box{hint}, allowed: "
-                     f"{', '.join(ERROR_NAMES)}")
-        if fc.kind == "lost_commands" and fc.cycles < 1:
+        why = _reflex_problem(fc.reflex) if ok(f"{key}.reflex") else None
+        if why:
+            p.append(f"{key}.reflex = {fc.reflex!r}: {why}")
+        if ok(f"{key}.kind", f"{key}.cycles") and fc.kind == "lost_commands" and fc.cycles < 1:
             p.append(f"{key}.cycles = {fc.cycles}: lost_commands needs at least 1 cycle")
     return p
 

@@ -194,6 +194,14 @@ def _execute_run(scenario: Scenario, run_dir: Path, resume: bool = False):
     planned = sum(s == "planned" for s in plan.status)
     print(f"{'cached' if res.cached else 'new'} plan: {planned}/{len(plan.status)} way-points planned, "
           f"motion {sum(sum(x.durations_s) for x in plan.pieces):.1f} s")
+    if planned == 0:  # nothing to execute: say why instead of an empty run that exits 0
+        statuses = [str(s) for s in plan.status]
+        why = ", ".join(f"{statuses.count(s)} {s}" for s in sorted(set(statuses))) or "the trajectory has no way-points"
+        print(f"run stopped: 0 of {len(plan.status)} way-points planned ({why}): the home pose "
+              f"(robot.home_deg = {list(scenario.robot.home_deg)}) or the lab makes every way-point unreachable "
+              f"(unreachable_ik: no collision-free arm configuration views the sample; unreachable_path: no "
+              f"collision-free path, e.g. from a home pose in collision); nothing executed", file=sys.stderr)
+        return None
     with make_arm(scenario) as arm:
         guard = _make_guard(scenario, arm)
         try:

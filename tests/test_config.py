@@ -319,8 +319,110 @@ motion = 2
         _load(text, tmp_path)
     problems = _problems(exc)
     assert len(problems) == 4, problems
+    # the names are per-key problems (reported first), the geometry and the trigger cross-field ones
     assert [p.split(" ")[0].rstrip(":") for p in problems] == [
-        "lab.robot_base_xyz_m", "driver.arm", "faults[0]", "faults[1].reflex"]
+        "driver.arm", "faults[1].reflex", "lab.robot_base_xyz_m", "faults[0]"]
+
+
+def test_per_key_problems_and_names_reported_together(tmp_path: Path):
+    # issue 11: driver.arm and faults[].reflex were checked only when no other key was bad
+    text = """
+seed = -1
+[driver]
+arm = "kuka"
+[[faults]]
+kind = "reflex"
+reflex = "cartesian_reflx"
+motion = 2
+"""
+    with pytest.raises(ConfigError) as exc:
+        _load(text, tmp_path)
+    problems = _problems(exc)
+    assert len(problems) == 3, problems
+    seed, arm, reflex = problems
+    assert seed.startswith("seed = -1: ") and "[0, 9223372036854775807]" in seed
+    assert arm.startswith("driver.arm = 'kuka': ") and "allowed: sim, franka" in arm
+    assert reflex.startswith("faults[0].reflex = 'cartesian_reflx': ") and "did you mean 'cartesian_reflex'" in reflex
+    assert "3 problem(s)" in str(exc.value)
+
+
+def test_cross_field_checks_run_beside_per_key_problems_but_not_on_a_bad_key(tmp_path: Path):
+    # a bad value is replaced by its default in the scenario: no cross-field check may report on it
+    text = """
+speed_factor = 2.0
+[lab]
+robot_base_xyz_m = [0.0, 0.5, -0.4]
+[robot]
+home_deg = [0, -45, 0, -135, 0, 90, 200]
+[[faults]]
+kind = "reflex"
+reflex = "nope"
+"""
+    with pytest.raises(ConfigError) as exc:
+        _load(text, tmp_path)
+    keys = [p.split(" ")[0].rstrip(":") for p in _problems(exc)]
+    assert keys == ["speed_factor", "faults[0].reflex", "lab.robot_base_xyz_m", "robot.home_deg[6]", "faults[0]"]
+    with pytest.raises(ConfigError) as exc:
+        _load('[lab]\ntable_top_z_m = "low"\nrobot_base_xyz_m = [0.0, -0.55, -0.5]\n', tmp_path)
+    (p,) = _problems(exc)  # not also "the base must stand on the table at -0.4" (the default's height)
+    assert p.startswith("lab.table_top_z_m = 'low'"), p
+
+
+@pytest.mark.parametrize("model, joint, value, allowed", [
+    ("panda", 7, 200.0, "allowed [-166.00, 166.00] deg ([-2.8973, 2.8973] rad"),
+    ("panda", 4, 10.0, "allowed [-176.00, -4.00] deg ([-3.0718, -0.0698] rad"),
+    ("fr3", 6, 10.0, "allowed [25.20, 264.80] deg ([0.4398, 4.6216] rad"),
+])
+def test_home_pose_outside_the_joint_limits_is_a_config_error(tmp_path: Path, model: str, joint: int, value: float,
+                                                              allowed: str):
+    home = [0.0, -45.0, 0.0, -135.0, 0.0, 90.0, 45.0]
+    home[joint - 1] = value
+    with pytest.raises(ConfigError) as exc:
+        _load(f'[robot]\nmodel = "{model}"\nhome_deg = {home}\n', tmp_path)
+    (p,) = _problems(exc)
+    assert p.startswith(f"robot.home_deg[{joint - 1}] = {value:g}: joint {joint} "), p
+    assert allowed in p and model in p, p
+
+
+def test_home_pose_at_the_limits_is_allowed():
+    lim = (-166.0, -101.0, 166.0, -176.0, -166.0, -1.0, 166.0)  # just inside the Panda's limits (deg)
+    assert scenario_from_dict({"robot": {"home_deg": list(lim)}}).robot.home_deg == lim
+    assert scenario_from_dict({"robot": {"home_deg": [0, -45, 0, -4.0, 0, 90, 45]}})
+
+
+def test_cli_check_reports_a_home_pose_outside_the_limits(tmp_path: Path):
+    bad = tmp_path / "home.toml"
+    bad.write_text("[robot]\nhome_deg = [0, -45, 0, -135, 0, 90, 200]\n")
+    proc = _cli("config", "check", "--config", str(bad), cwd=tmp_path)
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert "robot.home_deg[6] = 200: joint 7 is outside the panda's joint limits" in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize("text, line, key, first", [
+    ("seed = 1\nseed = 2\n", 2, "seed", 1),
+    ("[lab]\ntable_top_z_m = -0.4\n  table_top_z_m   = -0.4  # again\n", 3, "lab.table_top_z_m", 2),
+    ('[[faults]]\nkind = "reflex"\nmotion = 1\n[[faults]]\nkind = "user_stop"\nat_s = 1.0\nkind = "reflex"\n', 7,
+     "faults[1].kind", 5),
+    ("[demo]\nwaypoints_deg = [\n  [0, -45, 0, -135, 0, 90, 45],\n]\nwaypoints_deg = []\n", 5, "demo.waypoints_deg", 2),
+    ('"seed" = 1\nseed = 2\n', 2, "seed", 1),
+])
+def test_duplicate_key_names_the_key_and_both_lines(tmp_path: Path, text: str, line: int, key: str, first: int):
+    path = tmp_path / "dup.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(path)
+    (p,) = _problems(exc)
+    assert p.startswith(f"{path}:{line}: key '{key}' defined twice (first at line {first})"), p
+    assert "keep one" in p
+
+
+def test_cli_check_duplicate_key_names_it(tmp_path: Path):
+    path = tmp_path / "dup.toml"
+    path.write_text("[lab]\ntable_top_z_m = -0.40\ntable_top_z_m = -0.45\n")
+    proc = _cli("config", "check", "--config", str(path), cwd=tmp_path)
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert f"{path}:3: key 'lab.table_top_z_m' defined twice (first at line 2)" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
 
 
 @pytest.mark.parametrize("data", [
@@ -392,7 +494,7 @@ def test_key_table_has_one_row_per_key():
     assert len(keys) == len(set(keys))
     rows = key_table_markdown().splitlines()
     assert rows[0].startswith("| key |") and len(rows) == len(keys) + 2
-    for key, row in zip(keys, rows[2:]):
+    for key, row in zip(keys, rows[2:], strict=True):
         assert row.startswith(f"| `{key}` |") and row.count("|") == 6, row
     for expected in ("speed_factor", "lab.table_top_z_m", "holder.gripper", "faults[].reflex", "demo.waypoints_deg"):
         assert expected in keys
@@ -456,3 +558,19 @@ def test_cli_show_applies_overrides(tmp_path: Path):
     proc = _cli("config", "show", "--set", "speed_factor=0.25", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "'speed_factor': 0.25" in proc.stdout
+
+
+def test_cli_run_with_no_planned_waypoint_exits_1_and_says_why(tmp_path: Path):
+    # issue 11: a home pose that makes every way-point unreachable ran "0 of N executed" and exited 0.
+    # This one is inside the joint limits but folded into self-collision, so every path from it fails
+    # at once (12 way-points at n_side = 1: a few seconds).
+    home = "[0.0, 0.0, 0.0, -176.0, 0.0, 0.0, 45.0]"
+    proc = _cli("run", "--config", str(ROOT / "configs" / "default.toml"), "--set", "trajectory.n_side=1",
+                "--set", f"robot.home_deg={home}", "--set", "detector.backend=none", "--set", "planning.workers=1",
+                "--set", "faults=[]", cwd=tmp_path)
+    assert proc.returncode == 1, (proc.stdout, proc.stderr[-2000:])
+    assert "Traceback" not in proc.stderr
+    assert "run stopped: 0 of 12 way-points planned (" in proc.stderr, proc.stderr[-2000:]
+    assert "unreachable_path" in proc.stderr and home in proc.stderr
+    assert "nothing executed" in proc.stderr
+    assert "executed 0/0" not in proc.stdout  # no acquisition, no report of one
