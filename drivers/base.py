@@ -117,6 +117,30 @@ class CollisionBehavior:
         return cls(t, t, t, t, f, f, f, f)
 
 
+@dataclass(frozen=True)
+class FiredFault:
+    """A scheduled fault that took effect: its schedule index, kind, the box time it was due
+    and the box time it acted (s; later than due when it fell where it cannot act), and what
+    it did."""
+
+    index: int
+    kind: str
+    due_s: float
+    fired_s: float
+    detail: str
+
+
+@dataclass(frozen=True)
+class FaultProgress:
+    """Where a simulated box's fault schedule stands: its clock (s), the motions it has
+    started, and the faults that have fired. A resumed run hands it back, so no fault acts
+    twice and the schedule goes on from the same clock and motion count."""
+
+    time_s: float
+    motions: int
+    fired: "tuple[FiredFault, ...]" = ()
+
+
 class ArmDriver(ABC):
     """A 7-joint arm streamed at 1 kHz through a Franka-like controller box."""
 
@@ -159,6 +183,16 @@ class ArmDriver(ABC):
         """Time-stamped lines of what the box did (modes, reflexes, recoveries), where the
         backend can see them; the default has none."""
         return []
+
+    def fault_progress(self) -> "Optional[FaultProgress]":
+        """A simulated box's scheduled faults (``[[faults]]``): clock, motions started and the
+        faults that fired, for the journal. None where nothing is scheduled (a real box)."""
+        return None
+
+    def restore_faults(self, progress: FaultProgress) -> None:
+        """Continue a killed run's fault schedule (``hil run --resume``): the clock and motion
+        count go on from ``progress`` and its fired faults do not act again. A backend with
+        no schedule ignores it."""
 
     def close(self) -> None:
         """Release the connection; the default does nothing."""

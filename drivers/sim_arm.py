@@ -7,7 +7,8 @@ from typing import Optional
 
 import numpy as np
 
-from drivers.base import ArmDriver, ArmState, CollisionBehavior, MotionResult, RobotMode, StopCondition
+from drivers.base import (ArmDriver, ArmState, CollisionBehavior, FaultProgress, MotionResult, RobotMode,
+                          StopCondition)
 from drivers.config import Scenario
 from drivers.errors import CommandRejected, MotionAborted, RecoveryFailed, UserStopped
 from drivers.trajectory import JointTrajectory
@@ -106,6 +107,15 @@ class SimArmDriver(ArmDriver):
 
     def event_log(self) -> list[str]:
         return list(self.box.events)
+
+    def fault_progress(self) -> FaultProgress:
+        return FaultProgress(self.box.time_s, self.box.motion_index + 1,
+                             tuple(self.box.restored + self.box.fired))
+
+    def restore_faults(self, progress: FaultProgress) -> None:
+        self.box.restore(progress.time_s, progress.motions, list(progress.fired))
+        self.lab.set_joint_positions(self.box.q)
+        self._wall0, self._sim0 = time.monotonic(), self.box.time_s
 
     def close(self) -> None:
         if self._own_lab:

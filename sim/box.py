@@ -31,7 +31,7 @@ from typing import Callable, Optional
 import numpy as np
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, Synchronization, Trajectory
 
-from drivers.base import ArmState, CollisionBehavior, RobotMode
+from drivers.base import ArmState, CollisionBehavior, FiredFault, RobotMode
 from drivers.config import FaultConfig, Scenario
 from drivers.errors import ERROR_INDEX, NO_ERRORS, CommandRejected, ErrorFlags
 from drivers.robot_model import base_transform, forward_kinematics, home_rad, limits_for
@@ -94,11 +94,24 @@ class MotionOutcome:
     tail: CycleLog = field(default_factory=CycleLog.empty)
 
 
+#: Fault kinds that need a running motion (a control loop) to act. Due while none runs
+#: (idle, braking, automatic error recovery), they act at the first command of the next motion.
+MOTION_KINDS = ("reflex", "lost_commands", "external_force")
+
+
 @dataclass
 class _Fault:
     spec: FaultConfig
-    cycle: int = -1  # absolute trigger cycle once known
+    index: int  # position in the schedule (the scenario's [[faults]], then injected ones)
+    cycle: int = -1  # absolute cycle the fault acts at, once known
+    due: int = -1  # the cycle it was scheduled for (differs from ``cycle`` once deferred)
+    deferred: bool = False  # due while no motion ran: acts at the next motion's first command
     done: bool = False
+    started: bool = False  # lost_commands / external_force: some of its cycles have passed
+    fired_cycle: int = -1
+
+    def schedule(self, cycle: int) -> None:
+        self.cycle = self.due = cycle
 
 
 class ControllerBox:
@@ -146,14 +159,18 @@ class ControllerBox:
         self._missing_run = 0
         self._received = np.ones(100, dtype=bool)
         self._user_stop_until = -1
-        self._user_stop_s = 0.0
-        self._forces: list[tuple[int, int, int, np.ndarray]] = []  # (start, end, link, force)
+        self._user_stop_pending = False
         self._lab_events: list[tuple[int, int, str, tuple]] = []  # (cycle, seq, action, args)
         self._event_seq = 0
-        self.faults = [_Fault(f) for f in scenario.faults]
+        self.faults = [_Fault(f, i) for i, f in enumerate(scenario.faults)]
+        self.fired: list[FiredFault] = []  # faults that acted in this box's life
+        self.restored: list[FiredFault] = []  # faults a killed run's box fired (``restore``)
+        #: what the box did, in order: (phase, first cycle, last cycle, motion index); phase is
+        #: "motion", "braking", "recovery" or "idle"
+        self.phases: list[tuple[str, int, int, int]] = []
         for f in self.faults:
             if f.spec.at_s >= 0:
-                f.cycle = int(round(f.spec.at_s / DT))
+                f.schedule(int(round(f.spec.at_s / DT)))
                 self._schedule_obstacle(f)
         self.events: list[str] = []
         self.record = record
@@ -178,10 +195,17 @@ class ControllerBox:
     def log(self, text: str) -> None:
         self.events.append(f"[t={self.time_s:9.3f} s] {text}")
 
+    def _log_at(self, cycle: int, text: str) -> None:
+        """A log line stamped with its own box time (cycle), not the box's current time."""
+        self.events.append(f"[t={cycle * DT:9.3f} s] {text}")
+
     def _refresh_mode(self) -> None:
+        if self.mode != RobotMode.MOVE:
+            self._pass_time(self.cycle, self.cycle, "idle")  # faults due now (e.g. at_s = 0)
+            self._settle_user_stop()
         if self.mode == RobotMode.USER_STOPPED and 0 <= self._user_stop_until <= self.cycle:
-            self.mode = RobotMode.IDLE
-            self.log("user stop released: Idle")
+            self.mode = RobotMode.REFLEX if self.errors else RobotMode.IDLE
+            self._log_at(self._user_stop_until, f"user stop released: {self.mode.name.title()}")
 
     def state(self) -> ArmState:
         self._refresh_mode()
@@ -224,13 +248,87 @@ class ControllerBox:
 
     def inject(self, fault: FaultConfig) -> None:
         """Add a fault to the schedule (same semantics as a [[faults]] entry)."""
-        f = _Fault(fault)
+        f = _Fault(fault, len(self.faults))
         if fault.at_s >= 0:
-            f.cycle = int(round(fault.at_s / DT))
+            f.schedule(int(round(fault.at_s / DT)))
         elif fault.motion == self.motion_index and self.mode == RobotMode.MOVE:
-            f.cycle = self._motion_start + int(round(fault.after_s / DT))
+            f.schedule(self._motion_cycle(fault.after_s))
         self.faults.append(f)
         self._schedule_obstacle(f)
+
+    def _motion_cycle(self, after_s: float) -> int:
+        """The cycle of the command due ``after_s`` into the current motion (at least its first)."""
+        return self._motion_start + max(1, int(round(after_s / DT)))
+
+    # ------------------------------------------------------------------ fault bookkeeping
+    def _fire(self, f: "_Fault", cycle: int, detail: str) -> None:
+        """Mark ``f`` as having acted at ``cycle``; log it there, with its due time if later."""
+        f.done, f.fired_cycle = True, cycle
+        late = f" (due at t={f.due * DT:.3f} s)" if f.due >= 0 and cycle != f.due else ""
+        self._log_at(cycle, f"fault #{f.index} {f.spec.kind}: {detail}{late}")
+        self.fired.append(FiredFault(f.index, f.spec.kind, f.due * DT, cycle * DT, detail))
+
+    def _pass_time(self, first: int, last: int, phase: str) -> np.ndarray:
+        """Act on the faults due in cycles ``first``..``last`` while no motion runs (``phase``:
+        idle, braking or recovery). Joint offsets apply at their cycle; a user stop is pressed
+        there; the motion kinds (``MOTION_KINDS``) are deferred to the next motion's first
+        command. Returns the joint offset of each of those cycles, (last - first + 1, 7)."""
+        rows = np.tile(self.offset, (max(last - first + 1, 0), 1))
+        for f in self.faults:
+            if f.done or f.deferred or f.cycle < 0 or f.cycle > last:
+                continue
+            at = max(f.cycle, first)
+            k = f.spec.kind
+            if k == "joint_offset":
+                self.offset[f.spec.joint - 1] += f.spec.offset_rad
+                rows[at - first:, f.spec.joint - 1] += f.spec.offset_rad
+                self._fire(f, at, f"joint {f.spec.joint} offset {f.spec.offset_rad:+.4f} rad (during {phase})")
+            elif k == "user_stop":
+                until = at + int(round(f.spec.duration_s / DT))
+                self._user_stop_until = max(self._user_stop_until, until)
+                self._user_stop_pending = True
+                self._fire(f, at, f"user stop pressed for {f.spec.duration_s:g} s (during {phase})")
+            elif k in MOTION_KINDS:
+                f.deferred = True
+                self._log_at(at, f"fault #{f.index} {k} due during {phase}: no motion is running, it acts at "
+                                 f"the first command of the next motion")
+        return rows
+
+    def _settle_user_stop(self) -> None:
+        """After a non-motion phase: a user stop pressed in it holds the arm until released."""
+        if not self._user_stop_pending:
+            return
+        self._user_stop_pending = False
+        if self._user_stop_until > self.cycle:
+            self.mode = RobotMode.USER_STOPPED
+            self.log(f"UserStopped until t={self._user_stop_until * DT:.3f} s")
+        else:
+            self._log_at(self._user_stop_until, "user stop released")
+
+    def restore(self, time_s: float, motions: int, fired: list[FiredFault]) -> None:
+        """Continue a killed run's box (``--resume``): the clock at ``time_s``, ``motions``
+        motions already started, and the faults in ``fired`` (by index) already acted, so none
+        acts twice; joint offsets that fired stay applied and obstacles that appeared are back
+        as they would be now. Only before the first motion of this box."""
+        if self.motion_index >= 0 or self.mode != RobotMode.IDLE:
+            raise CommandRejected("restore after a motion", self.mode.name, self.errors)
+        self.cycle = max(self.cycle, int(round(time_s / DT)))
+        self.motion_index = motions - 1
+        by_index = {f.index: f for f in self.faults}
+        for rec in fired:
+            f = by_index.get(rec.index)
+            if f is None or f.spec.kind != rec.kind:
+                raise ValueError(f"fault #{rec.index} ({rec.kind}) is not in this box's schedule")
+            if f.spec.kind == "obstacle" and f.cycle < 0:
+                f.schedule(int(round(rec.fired_s / DT)))  # comes back where it would be now
+                self._schedule_obstacle(f)
+            f.done, f.fired_cycle = True, int(round(rec.fired_s / DT))
+            if f.spec.kind == "joint_offset":
+                self.offset[f.spec.joint - 1] += f.spec.offset_rad
+            self.restored.append(rec)
+        self.log(f"restored: clock t={self.time_s:.3f} s, {motions} motion(s) done, "
+                 f"{len(fired)} fault(s) already fired: {sorted(r.index for r in fired)}")
+        self._pass_time(self.cycle, self.cycle, "idle")
 
     # ------------------------------------------------------------------ lab events
     def _schedule_obstacle(self, f: "_Fault") -> None:
@@ -295,11 +393,9 @@ class ControllerBox:
             raise CommandRejected("idle during a motion", self.mode.name, self.errors)
         end = self.cycle + int(round(duration_s / DT))
         self._apply_lab_events(end)
-        for f in self.faults:  # joint offsets that fall into idle time still happen
-            if not f.done and 0 <= f.cycle < end and f.spec.kind == "joint_offset":
-                self.offset[f.spec.joint - 1] += f.spec.offset_rad
-                f.done = True
-                self.log(f"fault: joint {f.spec.joint} offset {f.spec.offset_rad:+.4f} rad (while idle)")
+        if end > self.cycle:
+            self._pass_time(self.cycle + 1, end, "idle")
+            self.phases.append(("idle", self.cycle + 1, end, self.motion_index))
         self.cycle = end
         self._refresh_mode()
 
@@ -315,13 +411,24 @@ class ControllerBox:
         self.last_motion_errors = NO_ERRORS
         self._first_command = True
         self._missing_run = 0
+        if np.any(self.offset):
+            # a joint offset moved the measured position off the last command; the motion
+            # starts from where the sensors say the arm is (the driver plans from there)
+            self.log(f"Move: the new motion starts from the measured position (joint offsets "
+                     f"{np.round(self.offset, 4).tolist()} rad taken up)")
+            self.q_c = self.q.copy()
+            self.offset = np.zeros(7)
         self._hist = np.tile(self.q_c, (3, 1))
         self.self_collision.reset()
         if self.contacts is not None:
             self.contacts.reset()
         for f in self.faults:
-            if not f.done and f.cycle < 0 and f.spec.motion == self.motion_index:
-                f.cycle = self._motion_start + int(round(f.spec.after_s / DT))
+            if f.done:
+                continue
+            if f.deferred:
+                f.cycle, f.deferred = self._motion_start + 1, False
+            elif f.cycle < 0 and f.spec.at_s < 0 and f.spec.motion == self.motion_index:
+                f.schedule(self._motion_cycle(f.spec.after_s))
                 self._schedule_obstacle(f)
         self.log(f"Move: motion {self.motion_index} started (joint position, joint impedance)")
 
@@ -361,6 +468,7 @@ class ControllerBox:
                                      out.detail, out.stop_reason, out.tail)
             pos += m
         if finished:
+            self._end_motion()
             self.mode = RobotMode.IDLE
             self.dq[:] = 0.0
             self.ddq[:] = 0.0
@@ -372,9 +480,11 @@ class ControllerBox:
         """Brake a running motion to rest (libfranka's StopMove); the box ends Idle."""
         if self.mode != RobotMode.MOVE:
             return MotionOutcome("stopped", 0, stop_reason=reason, tail=self._tail)
+        self._end_motion()
         n = self._brake(RobotMode.MOVE)
         self.mode = RobotMode.IDLE
         self.log(f"Idle: motion {self.motion_index} stopped ({reason}); braked in {n} cycles")
+        self._settle_user_stop()
         return MotionOutcome("stopped", 0, stop_reason=reason, tail=self._tail)
 
     # ------------------------------------------------------------------ one chunk
@@ -387,35 +497,32 @@ class ControllerBox:
         miss = miss.copy()
         events: list[tuple[int, int, str, str]] = []  # (row, priority, flag or kind, detail)
 
-        # faults scheduled in this chunk
+        # faults due in this chunk; which of them acted is decided once the chunk's end is
+        # known (a fault after the first failing cycle has not happened yet)
         offsets = np.tile(self.offset, (n, 1))
-        forces: list[tuple[int, int, int, np.ndarray]] = []
+        forces: list[tuple[int, int, int, np.ndarray]] = []  # (first row, end row, link, force)
+        touched: list[tuple[_Fault, int, int]] = []  # (fault, first row, end row)
         for f in self.faults:
-            if f.done or f.cycle < 0 or f.cycle >= c0 + n:
+            if f.done or f.deferred or f.cycle < 0 or f.cycle >= c0 + n:
                 continue
             r = max(f.cycle - c0, 0)
+            end = r + 1
             k = f.spec.kind
             if k == "lost_commands":
-                miss[r:r + f.spec.cycles] = True
-                if f.cycle + f.spec.cycles <= c0 + n:
-                    f.done = True
-                else:  # the rest of the loss falls into the next chunk
-                    f.spec = _replace(f.spec, cycles=f.spec.cycles - (n - r))
-                    f.cycle = c0 + n
-                continue
-            if k == "joint_offset":
+                end = max(f.cycle + f.spec.cycles - c0, 0)
+                miss[r:end] = True
+            elif k == "joint_offset":
                 offsets[r:, f.spec.joint - 1] += f.spec.offset_rad
-                events.append((r, 90, "joint_offset", f"joint {f.spec.joint} offset {f.spec.offset_rad:+.4f} rad"))
             elif k == "external_force":
-                end = f.cycle + max(1, int(round(f.spec.duration_s / DT)))
-                self._forces.append((f.cycle, end, f.spec.link, np.array(f.spec.force_n)))
-                events.append((r, 90, "external_force", f"{list(f.spec.force_n)} N on link {f.spec.link}"))
+                end = max(f.cycle + max(1, int(round(f.spec.duration_s / DT))) - c0, 0)
+                forces.append((r, end, f.spec.link, np.array(f.spec.force_n)))
             elif k == "reflex":
-                events.append((r, 0, f.spec.reflex, "injected fault"))
+                events.append((r, 0, f.spec.reflex, f"injected fault #{f.index}"))
             elif k == "user_stop":
-                events.append((r, 0, "user_stop", "injected user stop"))
-                self._user_stop_s = f.spec.duration_s
-            f.done = True
+                events.append((r, 0, "user_stop", f"injected user stop (fault #{f.index})"))
+            else:
+                continue
+            touched.append((f, r, end))
 
         # missing commands: constant-acceleration extrapolation, then give up
         if miss.any():
@@ -508,19 +615,16 @@ class ControllerBox:
             t_c, w_c, touches = self.contacts.scan(meas[:e])
             tau[:e] += t_c
             wrench[:e] += w_c
-        active = [fr for fr in self._forces if fr[1] > c0 and fr[0] < c0 + n]
-        if active:
+        if forces:
             rb = self.base[:3, :3]
             frames = forward_kinematics(meas[:e], self.base) if e > 0 else None
-            for start, end, link, force in active:
-                rows = np.arange(max(start - c0, 0), min(end - c0, e))
-                for r in rows:
+            for start, end, link, force in forces:
+                for r in range(start, min(end, e)):
                     fr = frames[r]
                     point = fr[link][:3, 3]
                     tau[r] += point_jacobian(fr, link, point).T @ force
                     wrench[r, :3] += rb.T @ force
                     wrench[r, 3:] += rb.T @ np.cross(point - fr[8][:3, 3], force)
-            self._forces = [fr for fr in self._forces if fr[1] > c0 + n]
         if cfg.torque_noise_nm > 0:
             tau += self.rng.normal(0.0, cfg.torque_noise_nm, size=(n, 7))
         if e > 0:
@@ -543,12 +647,15 @@ class ControllerBox:
                     stop_row, stop_reason = r, str(reason)
                     break
         ncommit = e if stop_row < 0 else stop_row + 1
+        aborting = stop_row < 0 and e < n
+        last = e if aborting else ncommit - 1  # the last row whose faults have acted
 
         # commit rows [0, ncommit)
+        if last >= 0:
+            self.offset = offsets[last].copy()  # an offset at the failing cycle happened too
         if ncommit > 0:
             self._hist = h[ncommit:ncommit + 3]
             self.q_c = cmd[ncommit - 1].copy()
-            self.offset = offsets[ncommit - 1].copy()
             self.dq = v[ncommit - 1].copy()
             self.ddq = a[ncommit - 1].copy()
             self.tau_ext = tau[ncommit - 1].copy()
@@ -558,14 +665,33 @@ class ControllerBox:
             self._append_log(CycleLog(cycles[:ncommit] * DT, meas[:ncommit], v[:ncommit], cmd[:ncommit],
                                       tau[:ncommit], np.full(ncommit, int(RobotMode.MOVE), dtype=np.int8)))
             self.cycle = int(cycles[ncommit - 1])
-        for r, p, k, detail in sorted(events):
-            if p >= 90 and r < ncommit:
-                self.log(f"fault: {detail}")
+        for f, r, end in touched:
+            if r > last:
+                continue  # not reached: still due
+            k = f.spec.kind
+            if k == "joint_offset":
+                self._fire(f, c0 + r, f"joint {f.spec.joint} offset {f.spec.offset_rad:+.4f} rad")
+            elif k in ("lost_commands", "external_force"):
+                if not f.started:
+                    f.started = True
+                    what = (f"{f.spec.cycles} commands lost" if k == "lost_commands" else
+                            f"{list(f.spec.force_n)} N on link {f.spec.link} for {f.spec.duration_s:g} s")
+                    self._fire(f, c0 + r, what)
+                    f.done = False  # until its last cycle has passed, or the motion ends
+                if end <= last + 1:
+                    f.done = True
+            elif k == "reflex":
+                self._fire(f, c0 + r, f"{f.spec.reflex} injected")
+            elif k == "user_stop":
+                self._fire(f, c0 + r, f"user stop pressed for {f.spec.duration_s:g} s")
+                self._user_stop_until = max(self._user_stop_until, c0 + r + int(round(f.spec.duration_s / DT)))
         if stop_row >= 0:
+            self._end_motion()
             nb = self._brake(RobotMode.MOVE)
             self.mode = RobotMode.IDLE
             self.log(f"Idle: motion {self.motion_index} stopped by the stop condition ({stop_reason}); "
                      f"braked in {nb} cycles")
+            self._settle_user_stop()
             return MotionOutcome("stopped", ncommit, stop_reason=stop_reason, tail=self._tail)
         stops = sorted((r, p, k, d) for r, p, k, d in events if p < 90 and r == e)
         if not stops:
@@ -578,11 +704,13 @@ class ControllerBox:
         names = sorted({k for _, _, k, _ in stops if k != "user_stop"}, key=lambda x: ERROR_INDEX[x])
         detail = "; ".join(f"{k}: {d}" for _, _, k, d in stops)
         t_fail = (c0 + e) * DT
+        self._end_motion()
         if any(k == "user_stop" for _, _, k, _ in stops) and not names:
             nb = self._brake(RobotMode.USER_STOPPED)
             self.mode = RobotMode.USER_STOPPED
-            self._user_stop_until = self.cycle + int(round(self._user_stop_s / DT))
             self.log(f"UserStopped: motion {self.motion_index} aborted by the user stop; braked in {nb} cycles")
+            self._user_stop_pending = True
+            self._settle_user_stop()
             return MotionOutcome("user_stopped", e, cycle=c0 + e - self._motion_start - 1, time_s=t_fail,
                                  detail=detail, tail=self._tail)
         flags = ErrorFlags.of(names)
@@ -593,7 +721,15 @@ class ControllerBox:
                  f"{flags}: {detail}")
         nb = self._brake(RobotMode.REFLEX)
         self.log(f"Reflex: braked to rest in {nb} cycles ({nb * DT:.3f} s)")
+        self._settle_user_stop()
         return MotionOutcome("aborted", e, flags, c0 + e - self._motion_start - 1, t_fail, detail, tail=self._tail)
+
+    def _end_motion(self) -> None:
+        """The motion's control loop ends: a command loss or force under way ends with it."""
+        for f in self.faults:
+            if f.started and not f.done:
+                f.done = True
+        self.phases.append(("motion", self._motion_start + 1, self.cycle, self.motion_index))
 
     # ------------------------------------------------------------------ braking
     def _brake(self, mode: RobotMode) -> int:
@@ -623,7 +759,8 @@ class ControllerBox:
         vel = np.diff(np.vstack([self.q_c, rows]), axis=0) / DT
         vel[-1] = 0.0
         cyc = np.arange(self.cycle + 1, self.cycle + 1 + steps)
-        meas = rows + self.offset
+        meas = rows + self._pass_time(int(cyc[0]), int(cyc[-1]), "braking")
+        self.phases.append(("braking", int(cyc[0]), int(cyc[-1]), self.motion_index))
         self._append_log(CycleLog(cyc * DT, meas, vel, rows, np.tile(self.tau_ext, (steps, 1)),
                                   np.full(steps, int(mode), dtype=np.int8)))
         self.q_c = rows[-1].copy()
@@ -673,7 +810,9 @@ class ControllerBox:
         vel = np.diff(np.vstack([start, rows]), axis=0) / DT
         vel[-1] = 0.0
         cyc = np.arange(self.cycle + 1, self.cycle + 1 + steps)
-        self._append_log(CycleLog(cyc * DT, rows + self.offset, vel, rows, np.zeros((steps, 7)),
+        meas = rows + self._pass_time(int(cyc[0]), int(cyc[-1]), "recovery")
+        self.phases.append(("recovery", int(cyc[0]), int(cyc[-1]), self.motion_index))
+        self._append_log(CycleLog(cyc * DT, meas, vel, rows, np.zeros((steps, 7)),
                                   np.full(steps, int(RobotMode.AUTOMATIC_ERROR_RECOVERY), dtype=np.int8)))
         self.cycle = int(cyc[-1])
         self.q_c = rows[-1].copy()
@@ -682,6 +821,7 @@ class ControllerBox:
         self.tau_ext = np.zeros(7)
         self.mode = RobotMode.IDLE
         self.log("Idle: recovered")
+        self._settle_user_stop()
 
 
 def _trailing_true(mask: np.ndarray, carry: int) -> int:
@@ -692,7 +832,3 @@ def _trailing_true(mask: np.ndarray, carry: int) -> int:
         return carry + len(mask)
     return int(len(mask) - 1 - np.flatnonzero(~mask)[-1])
 
-
-def _replace(spec: FaultConfig, **kw) -> FaultConfig:
-    import dataclasses
-    return dataclasses.replace(spec, **kw)

@@ -359,3 +359,103 @@ def test_random_valid_full_speed_segments_never_trip_the_box():
         out = run(box, segment(box.q, target, f=1.0))
         assert out.status == "finished", out.detail
         done += 1
+
+
+# ---------------------------------------------------------------------------------------
+# scheduled faults inside a block (issue 11): every fault acts exactly once, at its own time
+
+def _fault_box(faults, record=False):
+    return ControllerBox(scenario_from_dict({"seed": 3, "faults": faults}), record=record)
+
+
+def _fired(box):
+    return {f.index: f for f in box.fired}
+
+
+def test_fault_after_an_early_stop_in_the_same_block_still_happens():
+    """The reproduction: a joint offset due at 0.5 s, the motion stopped at 0.1 s by the stop
+    condition, then idle(1): the offset happens, at 0.5 s, and the log says so there."""
+    box = _fault_box([{"kind": "joint_offset", "joint": 3, "offset_rad": 0.02, "at_s": 0.5}])
+    out = run(box, segment(HOME, HOME + 0.5, f=0.3), stop_condition=lambda st: "stop" if st.time_s >= 0.1 else None)
+    assert out.status == "stopped"
+    assert box.offset[2] == 0.0  # not yet due
+    box.idle(1.0)
+    assert box.offset[2] == pytest.approx(0.02)
+    (f,) = box.fired
+    assert f.fired_s == pytest.approx(0.5) and f.due_s == pytest.approx(0.5)
+    assert any(line.startswith("[t=    0.500 s] fault #0 joint_offset") for line in box.events), box.events
+
+
+def test_reflex_early_in_a_block_keeps_the_later_faults_of_that_block():
+    faults = [{"kind": "reflex", "reflex": "joint_reflex", "at_s": 0.2},
+              {"kind": "joint_offset", "joint": 2, "offset_rad": -0.01, "at_s": 0.25},  # during braking
+              {"kind": "reflex", "reflex": "cartesian_reflex", "at_s": 0.3},  # after braking: next motion
+              {"kind": "joint_offset", "joint": 5, "offset_rad": 0.01, "at_s": 0.9}]  # while idle
+    box = _fault_box(faults)
+    out = run(box, segment(HOME, HOME + 0.5, f=0.3))
+    assert out.status == "aborted" and out.errors.names == ("joint_reflex",) and out.cycle == 199
+    fired = _fired(box)
+    assert set(fired) == {0, 1}  # the reflex and the offset during braking
+    assert fired[1].fired_s == pytest.approx(0.25)
+    box.automatic_error_recovery()
+    box.idle(1.0)
+    assert set(_fired(box)) == {0, 1, 3} and _fired(box)[3].fired_s == pytest.approx(0.9)
+    assert box.offset[1] == pytest.approx(-0.01) and box.offset[4] == pytest.approx(0.01)
+    # the reflex due at 0.3 s fell into braking/recovery: it aborts the next motion at its first command
+    out = run(box, segment(box.q, box.q + 0.1, f=0.3))
+    assert out.status == "aborted" and out.errors.names == ("cartesian_reflex",) and out.cycle == 0
+    f2 = _fired(box)[2]
+    assert f2.due_s == pytest.approx(0.3) and f2.fired_s > 1.0
+    assert any("fault #2 reflex due during" in line and line.startswith("[t=    0.300 s]") for line in box.events)
+
+
+def _block_run(step_by_step: bool):
+    """A 3 s motion (three blocks) with faults at the first, a middle and the last cycle of a
+    block, before and after a failing cycle, then recovery and a second motion."""
+    faults = [{"kind": "joint_offset", "joint": 1, "offset_rad": 0.001, "at_s": 0.001},  # first cycle, block 1
+              {"kind": "external_force", "link": 7, "force_n": [0, 0, -5], "at_s": 0.5, "duration_s": 0.05},
+              {"kind": "joint_offset", "joint": 2, "offset_rad": 0.001, "at_s": 1.0},  # last cycle, block 1
+              {"kind": "lost_commands", "cycles": 10, "at_s": 1.001},  # first cycle, block 2
+              {"kind": "joint_offset", "joint": 3, "offset_rad": 0.001, "at_s": 1.3},  # before the failing cycle
+              {"kind": "reflex", "reflex": "joint_reflex", "at_s": 1.5},  # the failing cycle, mid-block
+              {"kind": "joint_offset", "joint": 4, "offset_rad": 0.001, "at_s": 1.51},  # after it (braking)
+              {"kind": "joint_offset", "joint": 5, "offset_rad": 0.001, "at_s": 2.0},  # last cycle of block 2
+              {"kind": "reflex", "reflex": "cartesian_reflex", "motion": 1, "after_s": 0.2}]
+    box = _fault_box(faults, record=True)
+    target = HOME + np.array([0.6, 0.3, -0.5, 0.4, 0.6, 0.5, -0.6])
+    for _ in range(3):
+        rows = segment(box.q, target, f=0.1)
+        box.start_motion()
+        if step_by_step:
+            for k in range(len(rows)):
+                out = box.stream(rows[k:k + 1], finished=k == len(rows) - 1)
+                if out.status not in ("running", "finished"):
+                    break
+        else:
+            out = box.stream(rows)
+        if out.status == "finished":
+            break
+        box.automatic_error_recovery()
+        box.idle(0.3)
+    return box
+
+
+def test_block_evaluation_equals_one_command_at_a_time_with_faults_anywhere_in_a_block():
+    chunked, single = _block_run(False), _block_run(True)
+    assert chunked.phases[0][2] - chunked.phases[0][1] > 1000  # motion 0 spans two blocks before its reflex
+    assert chunked.log_digest() == single.log_digest()
+    assert chunked.events == single.events
+    assert chunked.fired == single.fired
+    fired = _fired(chunked)
+    assert sorted(fired) == list(range(9))  # every fault acted exactly once
+    assert len(chunked.fired) == 9
+    for i in range(8):  # the at_s faults acted at their own time (the braking offset too)
+        assert fired[i].fired_s == pytest.approx(fired[i].due_s, abs=1e-9), fired[i]
+    assert fired[5].fired_s == pytest.approx(1.5)
+    q = chunked.cycle_log
+    recovered = chunked.phases[2][2] * DT  # end of the first recovery
+    after = (q.time_s >= 1.51 - 1e-9) & (q.time_s <= recovered + 1e-9)
+    before = (q.time_s >= 1.3) & (q.time_s < 1.51 - 1e-9)
+    assert after.sum() > 400 and before.sum() > 100
+    assert np.allclose(q.q[after, 3] - q.q_c[after, 3], 0.001)  # the offset during braking is in the log
+    assert np.allclose(q.q[before, 3] - q.q_c[before, 3], 0.0)
