@@ -181,7 +181,13 @@ class Acquisition:
 
     def _after_stop(self, journal: Journal, waypoint: int, stop: MonitorStopped) -> None:
         """Journal a monitor stop, write what the monitor saw, wait for the workspace to
-        clear (monitor.clear_wait_s), then return to resume, or raise RunError to abort."""
+        clear (monitor.clear_wait_s), then return to resume, or raise RunError to abort.
+
+        While waiting, a camera (or the monitor) that raises counts as not clear (fail closed);
+        its exception is journaled as ``monitor_camera_error`` (waypoint, time_s, error: type
+        and message), once per distinct error in a row, and the ``aborted`` record after
+        monitor.max_wait_s carries the last one (``camera_error``) and how many reads failed
+        (``camera_errors``)."""
         mc = self.scenario.monitor
         self.stops += 1
         st = self.arm.read_state()
@@ -210,14 +216,21 @@ class Acquisition:
                            f"(everything so far is in the journal; hil run --resume continues)")
         t0 = st.time_s
         clear_since = None
+        last_error, repeated, n_errors = None, None, 0
         while True:
             self.arm.wait(self.guard.period_s)
             now = self.arm.read_state()
             try:
                 frames = [c.read() for c in self.guard.cameras]
                 clear = self.guard.monitor.workspace_clear(frames, now.q, now.time_s)
-            except Exception:
+                repeated = None
+            except Exception as exc:
                 clear = False  # fail closed: no picture, no resume
+                last_error, n_errors = f"{type(exc).__name__}: {exc}", n_errors + 1
+                if last_error != repeated:  # journal it once, not at every period
+                    journal.write("monitor_camera_error", waypoint=waypoint, time_s=now.time_s, error=last_error)
+                    self.log(f"  monitor: cannot see the workspace while waiting ({last_error})")
+                    repeated = last_error
             if clear:
                 clear_since = now.time_s if clear_since is None else clear_since
                 if now.time_s - clear_since >= mc.clear_wait_s:
@@ -227,8 +240,12 @@ class Acquisition:
             else:
                 clear_since = None
             if now.time_s - t0 > mc.max_wait_s:
-                journal.write("aborted", reason=f"workspace not clear after monitor.max_wait_s = {mc.max_wait_s} s")
-                raise RunError(f"the workspace did not clear within monitor.max_wait_s = {mc.max_wait_s} s; "
+                seen = {} if last_error is None else {"camera_error": last_error, "camera_errors": n_errors}
+                journal.write("aborted", reason=f"workspace not clear after monitor.max_wait_s = {mc.max_wait_s} s",
+                              **seen)
+                why = "" if last_error is None else (f" ({n_errors} camera read(s) failed, the last with "
+                                                     f"{last_error})")
+                raise RunError(f"the workspace did not clear within monitor.max_wait_s = {mc.max_wait_s} s{why}; "
                                f"run stopped (hil run --resume continues)")
 
     def _live_path(self, q0: np.ndarray, q1: np.ndarray) -> Optional[np.ndarray]:

@@ -264,3 +264,45 @@ realtime = true
     calibrated = {r["exposure"] for r in recs if r["type"] == "calibration"}
     assert calibrated == set(numbers)
     assert not list((journal.parent / "projections").glob("*.part"))
+
+
+def test_camera_error_while_waiting_after_a_monitor_stop_is_journaled_and_fails_closed(tmp_path):
+    """After a monitor stop the workspace must be seen clear before the run resumes; a camera that
+    raises counts as not clear (fail closed), and its exception is journaled, not lost: once per
+    distinct error in a ``monitor_camera_error`` record, and the last one on the ``aborted`` record
+    and in the RunError after monitor.max_wait_s (issue 11)."""
+    import types
+
+    from hil.acquisition import MonitorStopped, RunError
+    from hil.journal import Journal
+
+    sc = scenario_from_dict({"monitor": {"max_wait_s": 1.0, "clear_wait_s": 0.1}})
+
+    class Clock:
+        t = 0.0
+
+    def state():
+        return types.SimpleNamespace(time_s=Clock.t, q=np.zeros(7))
+
+    def wait(dt):
+        Clock.t += dt
+
+    class DeadCamera:
+        def read(self):
+            raise RuntimeError("frame didn't arrive within 5000 ms")
+
+    monitor = types.SimpleNamespace(workspace_clear=lambda frames, q, t: True)
+    guard = types.SimpleNamespace(period_s=0.05, cameras=[DeadCamera()], monitor=monitor,
+                                  check=lambda st, q: (_ for _ in ()).throw(RuntimeError("camera down")))
+    acq = Acquisition.__new__(Acquisition)
+    acq.scenario, acq.run_dir, acq.guard, acq.stops, acq.log = sc, tmp_path, guard, 0, lambda s: None
+    acq.arm = types.SimpleNamespace(read_state=state, wait=wait)
+    with Journal(tmp_path / "journal.jsonl") as journal, pytest.raises(RunError) as exc:
+        acq._after_stop(journal, 3, MonitorStopped("camera0: no frame for 0.2 s", None))
+    assert "RuntimeError: frame didn't arrive within 5000 ms" in str(exc.value)
+    recs = read_journal(tmp_path / "journal.jsonl")
+    assert [r["type"] for r in recs] == ["monitor_stop", "monitor_camera_error", "aborted"], recs
+    err = recs[1]
+    assert err["waypoint"] == 3 and err["error"] == "RuntimeError: frame didn't arrive within 5000 ms"
+    assert recs[2]["camera_error"] == err["error"] and recs[2]["camera_errors"] >= 20  # every read failed
+    assert "monitor_clear" not in [r["type"] for r in recs]  # never resumed on a missing picture
