@@ -428,13 +428,54 @@ def read_rtk_geometry(path: str | os.PathLike) -> list[dict]:
     views = []
     for element in root:
         if element.tag in current:
-            current[element.tag] = float(element.text)
+            current[element.tag] = _xml_number(path, element, "")
         elif element.tag == "Projection":
+            where = f" of projection {len(views)}"
             view = {}
             for child in element:
                 if child.tag in current:
-                    current[child.tag] = float(child.text)
+                    current[child.tag] = _xml_number(path, child, where)
                 elif child.tag == "Matrix":
-                    view["Matrix"] = np.array(child.text.split(), dtype=float).reshape(3, 4)
+                    view["Matrix"] = _xml_matrix(path, child, where)
             views.append({**current, **view})
     return views
+
+
+def _xml_words(path, element: ElementTree.Element, where: str, expected: str) -> list[str]:
+    words = (element.text or "").split()
+    if not words:
+        raise ValueError(f"{path}: <{element.tag}>{where} is empty, expected {expected}")
+    return words
+
+
+def _xml_number(path, element: ElementTree.Element, where: str) -> float:
+    """The number an RTK parameter element holds; ValueError naming the file and element if not one."""
+    words = _xml_words(path, element, where, "a number")
+    try:
+        if len(words) != 1:
+            raise ValueError
+        return float(words[0])
+    except ValueError:
+        raise ValueError(f"{path}: <{element.tag}>{where} = {' '.join(words)[:60]!r}: expected a number") from None
+
+
+def _xml_matrix(path, element: ElementTree.Element, where: str) -> np.ndarray:
+    """The 3 x 4 matrix a ``<Matrix>`` holds (12 numbers, row by row); ValueError naming the
+    file and element if it holds anything else."""
+    words = _xml_words(path, element, where, "a 3 x 4 matrix (12 numbers, row by row)")
+    bad = next((w for w in words if not _is_number(w)), None)
+    if bad is not None:
+        raise ValueError(f"{path}: <{element.tag}>{where}: {bad[:30]!r} is not a number, expected a 3 x 4 matrix "
+                         f"(12 numbers, row by row)")
+    if len(words) != 12:
+        raise ValueError(f"{path}: <{element.tag}>{where} holds {len(words)} numbers, expected 12 (a 3 x 4 "
+                         f"matrix, row by row)")
+    return np.array(words, dtype=float).reshape(3, 4)
+
+
+def _is_number(word: str) -> bool:
+    try:
+        float(word)
+    except ValueError:
+        return False
+    return True

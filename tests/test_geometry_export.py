@@ -375,7 +375,7 @@ def test_write_rtk_geometry_round_trips(lab_geometry, tmp_path):
     assert root.tag == "RTKThreeDCircularGeometry" and root.get("version") == "3"
     projections = root.findall("Projection")
     assert len(projections) == len(views)
-    for element, (geometry, m) in zip(projections, views):
+    for element, (geometry, m) in zip(projections, views, strict=True):
         params = ge.rtk_parameters(geometry, m)
         for name in ge.RTK_PARAMETER_NAMES:
             assert float(element.findtext(name)) == params[name]  # exact: repr round-trips
@@ -384,7 +384,7 @@ def test_write_rtk_geometry_round_trips(lab_geometry, tmp_path):
         assert np.max(np.abs(matrix - rtk_documented_matrix(params))) < 1e-6
     back = ge.read_rtk_geometry(path)
     assert len(back) == len(views)
-    for got, (geometry, m) in zip(back, views):
+    for got, (geometry, m) in zip(back, views, strict=True):
         params = ge.rtk_parameters(geometry, m)
         assert {k: got[k] for k in ge.RTK_PARAMETER_NAMES} == params
         assert np.array_equal(got["Matrix"], ge.rtk_matrix(params))
@@ -516,3 +516,30 @@ def test_real_rtk_forward_projection_lands_on_our_pixels(rtk, tmp_path):
         centroid = np.array([np.sum(img * cols), np.sum(img * rows)]) / img.sum()
         expected = ge.project(ge.projection_matrix(g, m), hot_mm)[0]
         assert np.max(np.abs(centroid - expected)) < 0.1, (k, centroid, expected)
+
+
+# ---------------------------------------------------------------------------------------
+# malformed geometry files (issue 11): a clear ValueError naming the file and the element
+
+_HEAD = '<?xml version="1.0"?>\n<RTKThreeDCircularGeometry version="3">\n'
+
+
+@pytest.mark.parametrize("body, names", [
+    ("<Projection><GantryAngle>10</GantryAngle><Matrix/></Projection>",
+     ["projection 0", "<Matrix>", "empty", "3 x 4"]),
+    ("<Projection><Matrix>1 2 3</Matrix></Projection>", ["projection 0", "<Matrix>", "3 numbers", "12"]),
+    ("<Projection><Matrix>1 2 3 4 5 6 7 8 9 10 11 x</Matrix></Projection>", ["projection 0", "<Matrix>", "'x'"]),
+    ("<Projection><Matrix>" + " ".join(["1"] * 12) + "</Matrix></Projection><Projection><GantryAngle/></Projection>",
+     ["projection 1", "<GantryAngle>", "empty", "a number"]),
+    ("<SourceToIsocenterDistance>far</SourceToIsocenterDistance><Projection/>",
+     ["<SourceToIsocenterDistance>", "'far'", "a number"]),
+], ids=["empty-matrix", "short-matrix", "word-in-matrix", "empty-parameter", "word-parameter"])
+def test_malformed_rtk_geometry_is_a_clear_error_naming_file_and_element(tmp_path, body: str, names: list[str]):
+    path = tmp_path / "rtk_geometry.xml"
+    path.write_text(_HEAD + body + "\n</RTKThreeDCircularGeometry>\n")
+    with pytest.raises(ValueError) as exc:
+        ge.read_rtk_geometry(path)
+    text = str(exc.value)
+    assert str(path) in text, text
+    for name in names:
+        assert name in text, (name, text)
