@@ -12,7 +12,8 @@ percent. On that cost:
   avoids, since it costs time.
 - ``optimised_order`` builds a tour: greedy nearest neighbour over (way-point, candidate)
   pairs from the start configuration, then 2-opt moves on the estimated-time matrix until no
-  move gains, and the candidates re-chosen by ``choose_candidates`` on the final order.
+  move gains (the leg from the start configuration included, so the first way-point can
+  change), and the candidates re-chosen by ``choose_candidates`` on the final order.
 """
 
 from __future__ import annotations
@@ -70,10 +71,6 @@ def choose_candidates(order: Sequence[int], candidates: Sequence[np.ndarray], st
     return chosen, best
 
 
-def _tour_cost(seq: np.ndarray, dist: np.ndarray, start_cost: np.ndarray) -> float:
-    return float(start_cost[seq[0]] + dist[seq[:-1], seq[1:]].sum())
-
-
 def optimised_order(indices: Sequence[int], candidates: Sequence[np.ndarray], start_q: np.ndarray,
                     limits: JointLimits, max_passes: int = 200) -> list[int]:
     """A visiting order of ``indices`` with a short estimated motion time (see module doc).
@@ -99,14 +96,18 @@ def optimised_order(indices: Sequence[int], candidates: Sequence[np.ndarray], st
         seq_wp.append(k)
         seq_q.append(allq[best])
         cur = allq[best]
-    # 2-opt on the chosen configurations (reversing a stretch keeps its candidates)
+    # 2-opt on the chosen configurations (reversing a stretch keeps its candidates). The
+    # start pose is node n, fixed first in the tour: a reversal right after it changes the
+    # first leg (cost start_cost) and so the first way-point; the tour is open at the end.
     q = np.array(seq_q)
-    dist = segment_time_estimate(q[:, None, :], q[None, :, :], limits)
-    start_cost = segment_time_estimate(np.asarray(start_q)[None], q, limits)
-    seq = np.arange(n)
+    dist = np.zeros((n + 1, n + 1))
+    dist[:n, :n] = segment_time_estimate(q[:, None, :], q[None, :, :], limits)
+    dist[n, :n] = segment_time_estimate(np.asarray(start_q, dtype=float)[None], q, limits)  # start_cost
+    dist[:n, n] = dist[n, :n]  # (never used: nothing returns to the start)
+    seq = np.concatenate([[n], np.arange(n)])
     for _ in range(max_passes):
         improved = False
-        for i in range(0, n - 2):
+        for i in range(0, n - 1):
             a = seq[i]
             b = seq[i + 1]
             c = seq[i + 2:]
@@ -121,4 +122,5 @@ def optimised_order(indices: Sequence[int], candidates: Sequence[np.ndarray], st
                 improved = True
         if not improved:
             break
+    seq = seq[1:]
     return [idx[seq_wp[s]] for s in seq]

@@ -29,11 +29,11 @@ def test_viterbi_matches_brute_force():
     chosen, cost = choose_candidates(order, cands, start, LIM)
     best = min(itertools.product(range(3), repeat=5),
                key=lambda ks: sum(segment_time_estimate(a, b, LIM) for a, b in
-                                  zip([start] + [cands[i][k] for i, k in zip(order, ks)][:-1],
-                                      [cands[i][k] for i, k in zip(order, ks)])))
+                                  zip([start] + [cands[i][k] for i, k in zip(order, ks, strict=True)][:-1],
+                                      [cands[i][k] for i, k in zip(order, ks, strict=True)], strict=True)))
     assert tuple(chosen) == best
-    path = [start] + [cands[i][k] for i, k in zip(order, chosen)]
-    assert abs(cost - sum(segment_time_estimate(a, b, LIM) for a, b in zip(path[:-1], path[1:]))) < 1e-9
+    path = [start] + [cands[i][k] for i, k in zip(order, chosen, strict=True)]
+    assert abs(cost - sum(segment_time_estimate(a, b, LIM) for a, b in zip(path[:-1], path[1:], strict=True))) < 1e-9
 
 
 def test_optimised_order_visits_each_once_and_beats_a_shuffled_order():
@@ -48,3 +48,25 @@ def test_optimised_order_visits_each_once_and_beats_a_shuffled_order():
     _, t_opt = choose_candidates(order, cands, start, LIM)
     _, t_given = choose_candidates(idx, cands, start, LIM)
     assert t_opt < 0.5 * t_given
+
+
+def _path_time(order, cands, start, k=0):
+    path = [start] + [cands[i][k] for i in order]
+    return sum(float(segment_time_estimate(a, b, LIM)) for a, b in zip(path[:-1], path[1:], strict=True))
+
+
+def test_the_first_waypoint_is_optimised_too_with_the_start_leg_cost():
+    """Seven way-points on a line in joint 1, the start pose far off in joint 2 but nearer one
+    end: the nearest neighbour takes the middle way-point first (all are about as far from the
+    start, joint 2 dominates) and must come back; the best tour starts at the end nearer the
+    start pose and sweeps once. Before issue 11 the first way-point was never moved."""
+    xs = [0.0, 0.5, -0.5, 1.0, -1.0, 1.5, -1.5]  # index 0 in the middle
+    cands = [np.array([[x, 0.0, 0, -1.5, 0, 1.5, 0]]) for x in xs]
+    idx = list(range(len(xs)))
+    for start_j1, best_first in ((-1.0, 6), (1.0, 5)):  # the start leg decides which end
+        start = np.array([start_j1, 2.0, 0, -1.5, 0, 1.5, 0])
+        order = optimised_order(idx, cands, start, LIM)
+        assert sorted(order) == idx
+        best = min(itertools.permutations(idx), key=lambda o: _path_time(o, cands, start))
+        assert order[0] == best_first == best[0], (order, best)
+        assert abs(_path_time(order, cands, start) - _path_time(best, cands, start)) < 1e-9
