@@ -99,8 +99,11 @@ def new_run_dir(scenario: Scenario) -> Path:
 
 
 def write_scenario(scenario: Scenario, path: Path) -> None:
-    """The effective scenario (after --set overrides) as TOML, so a resume uses the same."""
-    path.write_text(tomli_w.dumps(_tomlable(dataclasses.asdict(scenario))))
+    """The effective scenario (after --set overrides) as TOML, so a resume uses the same.
+    Written atomically (``hil.atomic``: never half a file, even on a full disk)."""
+    from hil.atomic import atomic_write_text
+
+    atomic_write_text(path, tomli_w.dumps(_tomlable(dataclasses.asdict(scenario))))
 
 
 def _tomlable(obj):

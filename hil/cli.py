@@ -171,26 +171,32 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _execute_run(scenario: Scenario, run_dir: Path, resume: bool = False):
     """Plan (or load the cached plan), execute the acquisition into ``run_dir`` and write its
     report; the RunSummary, or None if the run stopped (the report is written either way)."""
-    import shutil
-
     from drivers.factory import make_arm
     from hil.acquisition import Acquisition, RunError
     from hil.projections import imaging
-    from hil.plan_store import plan_path
+    from hil.plan_store import PlanFileError, load_plan_file, save_plan_file
     from hil.planner import plan_acquisition
     from hil.results import write_run_report
 
     print(f"scenario {scenario.name!r}: {scenario.trajectory.kind} trajectory, {scenario.holder.gripper} gripper, "
           f"driver {scenario.driver.arm}, run directory {run_dir}")
-    res = plan_acquisition(scenario)
+    res = plan_acquisition(scenario)  # the cached plan (verified) or a new one: what is executed
     plan = res.plan
-    if resume and (run_dir / "plan.json").exists():
-        from hil.plan_store import load_plan_file
-        old = load_plan_file(run_dir / "plan.json")
-        if (old.env_id, old.request_id) != (plan.env_id, plan.request_id):
+    run_plan = run_dir / "plan.json"
+    if resume and run_plan.exists():
+        try:
+            old = load_plan_file(run_plan)
+        except PlanFileError as exc:  # e.g. cut off by a full disk: never executed, replaced below
+            print(f"--resume: {run_plan} is damaged and not used ({exc.reason}); "
+                  + ("restored it from the plan cache" if res.cached
+                     else "no usable cached plan: replanned and rewrote it"))
+            old = None
+        if old is not None and (old.env_id, old.request_id) != (plan.env_id, plan.request_id):
             raise UsageError(f"--resume {run_dir}: the overrides change the plan (environment or request id "
                              f"differs from the run's plan.json); resume with the run's own settings")
-    shutil.copyfile(plan_path(Path(scenario.planning.cache_dir), plan.env_id, plan.request_id), run_dir / "plan.json")
+    # the run's copy of the executed plan, written atomically: a full disk leaves the old copy
+    # (or none), never a truncated file
+    save_plan_file(plan, run_plan)
     planned = sum(s == "planned" for s in plan.status)
     print(f"{'cached' if res.cached else 'new'} plan: {planned}/{len(plan.status)} way-points planned, "
           f"motion {sum(sum(x.durations_s) for x in plan.pieces):.1f} s")
@@ -375,7 +381,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"arm error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:  # unwritable run or cache directory, full disk, ...
-        print(f"error: {exc.strerror or exc}: {exc.filename or ''}", file=sys.stderr)
+        from hil.atomic import FileWriteError
+
+        where = (f" while writing {exc.filename}" if isinstance(exc, FileWriteError)
+                 else f": {exc.filename}" if exc.filename else "")
+        print(f"error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("interrupted; the journal keeps everything recorded so far (hil run --resume)", file=sys.stderr)

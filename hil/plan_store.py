@@ -8,7 +8,7 @@ replans, as the paper does.
 File
 ----
 One UTF-8 JSON file per plan, ``<cache_dir>/plan-<env_id[:16]>-<request_id[:16]>.json``,
-written atomically (a temporary file in the same directory, fsync, ``os.replace``), so a
+written atomically (``hil.atomic``: a temporary file in the same directory, fsync, ``os.replace``), so a
 crash never leaves a half-written file under the final name. The layout is meant to be read
 by people: the header first, one key per line, every joint configuration or direction on
 its own line. Top level, in this order::
@@ -72,19 +72,19 @@ import hashlib
 import json
 import logging
 import math
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 
+from hil.atomic import atomic_write_text
 from hil.identifiers import canonical_json
 
 __all__ = ["Piece", "Plan", "PlanFileError", "STATUSES", "FORMAT", "FORMAT_VERSION", "CHAIN_TOL_RAD",
-           "plan_path", "save_plan", "load_plan", "load_plan_file", "check_plan", "now_iso"]
+           "plan_path", "save_plan", "save_plan_file", "plan_file_text", "load_plan", "load_plan_file",
+           "check_plan", "now_iso"]
 
 log = logging.getLogger("hil.plan_store")
 
@@ -380,35 +380,31 @@ def _readable(obj: Any, indent: str = "") -> str:
     return canonical_json(obj).decode("ascii")
 
 
-def save_plan(plan: Plan, cache_dir: "str | Path") -> Path:
-    """Write ``plan`` atomically to its file in ``cache_dir`` (created if missing).
-
-    Returns the path. Raises ValueError (listing every problem) for an inconsistent plan.
-    """
+def plan_file_text(plan: Plan) -> str:
+    """The file content of ``plan`` (see the module docstring). Raises ValueError (listing
+    every problem) for an inconsistent plan."""
     problems = check_plan(plan)
     if problems:
         raise ValueError("refusing to save an inconsistent plan:\n" + "\n".join(f"  - {x}" for x in problems))
     doc = _to_document(plan)
     ordered = {"format": doc["format"], "version": doc["version"], "sha256": _body_sha256(doc),
                "meta": doc["meta"], "data": doc["data"]}
-    text = _readable(ordered) + "\n"
-    cache_dir = Path(cache_dir)
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    path = plan_path(cache_dir, plan.env_id, plan.request_id)
-    fd, tmp = tempfile.mkstemp(dir=cache_dir, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="ascii", newline="\n") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
+    return _readable(ordered) + "\n"
+
+
+def save_plan_file(plan: Plan, path: "str | Path") -> Path:
+    """Write ``plan`` atomically to ``path`` (``hil.atomic``: the file is either the old one or
+    complete; a failed write raises ``FileWriteError`` naming ``path``). Raises ValueError for an
+    inconsistent plan. Used for the cache and for a run directory's ``plan.json``."""
+    return atomic_write_text(path, plan_file_text(plan), encoding="ascii")
+
+
+def save_plan(plan: Plan, cache_dir: "str | Path") -> Path:
+    """Write ``plan`` atomically to its file in ``cache_dir`` (created if missing).
+
+    Returns the path. Raises ValueError (listing every problem) for an inconsistent plan.
+    """
+    return save_plan_file(plan, plan_path(cache_dir, plan.env_id, plan.request_id))
 
 
 def _reject(path: Path, reason: str) -> PlanFileError:

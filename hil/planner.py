@@ -18,6 +18,7 @@ The plan is cached under the environment and request identifiers (``hil.plan_sto
 from __future__ import annotations
 
 import math
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from hil.plan_store import Piece, Plan, load_plan, save_plan
 from hil.progress import Progress
 from hil.sampling import sample_waypoints
 from hil.timing import time_path_segments
+from hil.workers import exit_with_parent
 
 Log = Callable[[str], None]
 
@@ -103,7 +105,9 @@ def _map(fn, jobs: list, workers: int, label: str, progress: bool) -> list:
                 out.append(fn(job))
                 bar.update()
         else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
+            # the workers end themselves when this process dies (a killed plan leaves none behind)
+            with ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent,
+                                     initargs=(os.getpid(),)) as pool:
                 for r in pool.map(fn, jobs):
                     out.append(r)
                     bar.update()
@@ -156,7 +160,7 @@ def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool 
     else:
         order = list(reachable)
     chosen, est = choose_candidates(order, cands, start_q, limits)
-    q_sel = {i: cands[i][k] for i, k in zip(order, chosen)}
+    q_sel = {i: cands[i][k] for i, k in zip(order, chosen, strict=True)}
     timings["order_s"] = time.perf_counter() - t
 
     # 5. segments, in parallel for consecutive pairs, then the failures one by one

@@ -33,6 +33,7 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 
 from drivers.config import Scenario
+from hil.workers import exit_with_parent
 
 PROJECTIONS_DIR = "projections"
 
@@ -118,27 +119,11 @@ def load_geometry(run_dir: Path):
 _CALIBRATOR = None
 
 
-def _exit_with_parent(parent: int, period_s: float = 1.0) -> None:
-    """Exit this worker once its parent is gone (a killed run must not leave workers behind:
-    a pool's idle workers otherwise wait on their queue for ever)."""
-    import os
-    import threading
-    import time
-
-    def watch() -> None:
-        while True:
-            time.sleep(period_s)
-            if os.getppid() != parent:
-                os._exit(0)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
 def _init_worker(scenario: Scenario, geometry, parent: int) -> None:
     global _CALIBRATOR
     from hil.calibration import HelixCalibrator
 
-    _exit_with_parent(parent)
+    exit_with_parent(parent)  # a killed run must not leave workers behind
     _CALIBRATOR = HelixCalibrator.from_scenario(scenario, geometry)
 
 

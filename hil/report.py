@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Optional, Sequence
 
 import numpy as np
+
+from hil.atomic import atomic_open
 
 __all__ = ["StatsRow", "PAPER_ROWS", "format_ratio", "percent_tenths", "reachability_table", "write_csv",
            "coverage_map", "directions_to_lonlat", "MAP_STATUSES"]
@@ -88,7 +88,7 @@ class StatsRow:
         if self.executed is None and self.calibrated is not None:
             raise ValueError("StatsRow: calibrated is given but executed is not")
         known = [(n, v) for n, v in chain if v is not None]
-        for (n0, v0), (n1, v1) in zip(known, known[1:]):
+        for (n0, v0), (n1, v1) in zip(known, known[1:], strict=False):  # consecutive pairs
             if v1 > v0:
                 raise ValueError(f"StatsRow: {n1} = {v1} exceeds {n0} = {v0}")
 
@@ -157,7 +157,8 @@ def reachability_table(rows: Sequence[StatsRow]) -> str:
         for g in grippers:
             table.append([g] + [getattr(cells[(g, c)], attr) if (g, c) in cells else "-" for c in columns])
         widths = [max(len(line[i]) for line in table) for i in range(len(columns) + 1)]
-        fmt = lambda line: "| " + " | ".join(s.ljust(w) for s, w in zip(line, widths)) + " |"  # noqa: E731
+        fmt = lambda line, widths=widths: "| " + " | ".join(  # noqa: E731
+            s.ljust(w) for s, w in zip(line, widths, strict=True)) + " |"
         out.append(f"**{title}**: {caption}.\n")
         out.append(fmt(table[0]))
         out.append("|" + "|".join("-" * (w + 2) for w in widths) + "|")
@@ -188,15 +189,8 @@ def write_csv(path: "str | Path", rows: Iterable[StatsRow]) -> Path:
                       _pct(r.planned, r.potential), _pct(r.executed, r.planned),
                       _pct(r.calibrated, r.executed),
                       r.reachability, r.execution, r.calibration))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
-            csv.writer(fh).writerows(lines)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "w", newline="", encoding="utf-8") as fh:
+        csv.writer(fh).writerows(lines)
     return path
 
 
@@ -237,7 +231,8 @@ def coverage_map(path: "str | Path", lon_rad: np.ndarray, lat_rad: np.ndarray, s
         dpi: resolution; the figure is 10 x 5.6 in.
 
     Uses matplotlib's object API with the Agg canvas (no pyplot), so it never opens a window
-    whatever the backend. The legend lists every status present with its count.
+    whatever the backend. Written atomically (``hil.atomic``). The legend lists every status
+    present with its count.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -282,6 +277,6 @@ def coverage_map(path: "str | Path", lon_rad: np.ndarray, lat_rad: np.ndarray, s
                   bbox_to_anchor=(0.5, -0.06), ncol=len(handles), fontsize=9, frameon=False,
                   markerscale=max(1.0, 20.0 / size) ** 0.5)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, format="png", bbox_inches="tight", facecolor="white")
+    with atomic_open(path, "wb") as fh:  # a full disk never leaves half a PNG under the name
+        fig.savefig(fh, dpi=dpi, format="png", bbox_inches="tight", facecolor="white")
     return path

@@ -16,6 +16,10 @@ sample's reconstruction is centred on the origin; millimetres.
 * ``rtk_geometry.xml``: RTK ThreeDCircularProjectionGeometry.
 
 Conventions of the three forms: ``hil.geometry_export``.
+
+Every file here (and report.txt, stats.csv, coverage.png) is written atomically
+(``hil.atomic``): a kill or a full disk leaves the previous version, never half a file.
+Journal numbers that are ``null`` (non-finite when written) are read as NaN.
 """
 
 from __future__ import annotations
@@ -28,9 +32,16 @@ import numpy as np
 
 from drivers.config import Scenario
 from drivers.robot_model import holder_frames
+from hil.atomic import atomic_open, atomic_path, atomic_write_text
 from hil.journal import read_journal
 from hil.plan_store import Plan
 from hil.report import PAPER_ROWS, StatsRow, coverage_map, reachability_table, write_csv
+
+
+def _num(x) -> float:
+    """A journal number as float: NaN for a missing one or ``null`` (the journal writes
+    non-finite numbers as null)."""
+    return float("nan") if x is None else float(x)
 
 
 def waypoint_outcomes(plan: Plan, records: list[dict]) -> np.ndarray:
@@ -110,19 +121,26 @@ def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geome
         rows.append([r["exposure"], r["image"], r["waypoint"], int(bool(r.get("homing"))), int(bool(r.get("use"))),
                      int(ok), "" if c is None else ("" if ok else c["reason"]),
                      "" if c is None else c["detected"], "" if c is None else c["rejected"],
-                     "" if c is None else c["matched"], "" if c is None else f"{c['rms_px']:.4f}",
-                     "" if c is None else f"{c.get('predicted_px', float('nan')):.4f}"]
+                     "" if c is None else c["matched"], "" if c is None else f"{_num(c.get('rms_px')):.4f}",
+                     "" if c is None else f"{_num(c.get('predicted_px')):.4f}"]
                     + ([f"{v:.10g}" for v in p.ravel()] if p is not None else [""] * 12))
-    with open(out / "views.csv", "w", newline="") as f:
+    # every file atomically (hil.atomic): a full disk or a kill never leaves half a file
+    with atomic_open(out / "views.csv", "w", newline="") as f:
         csv.writer(f).writerows(rows)
-    (out / "usable.txt").write_text("".join(f"{r['image']}\n" for r in usable))
-    np.savetxt(out / "projection_matrices.txt", np.array(mats).reshape(-1, 12), fmt="%.10g",
-               header="3x4 projection matrices (row-major), object (sample) frame mm -> homogeneous (col, row) px; "
-                      "one view per line, in the order of usable.txt")
-    np.savetxt(out / "astra_cone_vec.txt", np.array(vecs).reshape(-1, 12), fmt="%.10g",
-               header="ASTRA cone_vec: srcX srcY srcZ dX dY dZ uX uY uZ vX vY vZ, object (sample) frame mm; "
-                      "order of usable.txt")
-    write_rtk_geometry(out / "rtk_geometry.xml", views)
+    atomic_write_text(out / "usable.txt", "".join(f"{r['image']}\n" for r in usable))
+    with atomic_path(out / "projection_matrices.txt") as tmp:
+        np.savetxt(tmp, np.array(mats).reshape(-1, 12), fmt="%.10g",
+                   header="3x4 projection matrices (row-major), object (sample) frame mm -> homogeneous (col, row) "
+                          "px; one view per line, in the order of usable.txt")
+    with atomic_path(out / "astra_cone_vec.txt") as tmp:
+        np.savetxt(tmp, np.array(vecs).reshape(-1, 12), fmt="%.10g",
+                   header="ASTRA cone_vec: srcX srcY srcZ dX dY dZ uX uY uZ vX vY vZ, object (sample) frame mm; "
+                          "order of usable.txt")
+    if views:  # RTK cannot read an empty geometry: none without a calibrated view
+        with atomic_path(out / "rtk_geometry.xml") as tmp:
+            write_rtk_geometry(tmp, views)
+    else:
+        (out / "rtk_geometry.xml").unlink(missing_ok=True)  # a stale one would contradict usable.txt
     return usable
 
 
@@ -148,8 +166,9 @@ def calibration_text(scenario: Scenario, records: list[dict], geometry) -> str:
         lines.append(f"  per image (median): {med('detected'):.0f} circle candidates, {med('rejected'):.0f} rejected "
                      f"as false positives, {med('matched'):.0f} spheres matched")
         if ok:
-            pred = [c.get("predicted_px", np.nan) for _, c in ok]
-            lines.append(f"  RMS residual of the calibrated: median {np.median([c['rms_px'] for _, c in ok]):.3f} px; "
+            pred = [_num(c.get("predicted_px")) for _, c in ok]
+            rms = [_num(c["rms_px"]) for _, c in ok]
+            lines.append(f"  RMS residual of the calibrated: median {np.median(rms):.3f} px; "
                          f"their predicted reprojection error of the sample volume: median {np.nanmedian(pred):.3f} px")
         ms = [sum(c["times_ms"].values()) for _, c in done if c["times_ms"]]
         if ms:
@@ -211,7 +230,7 @@ def write_run_report(run_dir: Path, scenario: Scenario, plan: Plan) -> str:
              f"pending way-points: {int(np.sum(outcomes == 'pending'))}\n")
     if geometry is not None:
         text += "\n" + calibration_text(scenario, records, geometry)
-    (run_dir / "report.txt").write_text(text)
+    atomic_write_text(run_dir / "report.txt", text)  # these three atomically (hil.atomic)
     write_csv(run_dir / "stats.csv", [row])
     lon, lat = lon_lat(plan.directions)
     status = np.where(outcomes == "pending", "failed", outcomes)  # not imaged (yet): shown like a failure
