@@ -82,7 +82,7 @@ import numpy as np
 from hil.atomic import atomic_write_text
 from hil.identifiers import canonical_json
 
-__all__ = ["Piece", "Plan", "PlanFileError", "STATUSES", "FORMAT", "FORMAT_VERSION", "CHAIN_TOL_RAD",
+__all__ = ["Piece", "Plan", "PlanFileError", "PlanCacheError", "STATUSES", "FORMAT", "FORMAT_VERSION", "CHAIN_TOL_RAD",
            "plan_path", "save_plan", "save_plan_file", "plan_file_text", "load_plan", "load_plan_file",
            "check_plan", "now_iso"]
 
@@ -399,12 +399,28 @@ def save_plan_file(plan: Plan, path: "str | Path") -> Path:
     return atomic_write_text(path, plan_file_text(plan), encoding="ascii")
 
 
+class PlanCacheError(OSError):
+    """The plan cache file cannot be written, for a reason the user must fix (the message says how)."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
 def save_plan(plan: Plan, cache_dir: "str | Path") -> Path:
     """Write ``plan`` atomically to its file in ``cache_dir`` (created if missing).
 
-    Returns the path. Raises ValueError (listing every problem) for an inconsistent plan.
+    Returns the path. Raises ValueError (listing every problem) for an inconsistent plan,
+    ``PlanCacheError`` when a directory stands at the cache file's path, another OSError
+    (``FileWriteError`` naming the file) when the write fails otherwise.
     """
-    return save_plan_file(plan, plan_path(cache_dir, plan.env_id, plan.request_id))
+    path = plan_path(cache_dir, plan.env_id, plan.request_id)
+    try:
+        return save_plan_file(plan, path)
+    except OSError as exc:
+        if not path.is_dir():
+            raise
+        raise PlanCacheError(exc.errno, f"cannot write the plan cache file {path}: it is a directory; remove that "
+                                        f"directory, or choose another planning.cache_dir") from exc
 
 
 def _reject(path: Path, reason: str) -> PlanFileError:
