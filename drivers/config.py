@@ -276,6 +276,8 @@ class RunConfig:
     output_dir: str = _f("runs", "", "parent directory of run directories")
     exposure_s: float = _f(1.0, "s", "exposure at each way-point (the sim clock skips it)", 0.0, 600.0)
     max_recoveries: int = _f(50, "", "reflex recoveries allowed in one run before it aborts", 0, 100000)
+    user_stop_wait_s: float = _f(60.0, "s", "how long a run waits for a pressed user stop to be released before "
+                                 "it stops (resumable)", 0.0, 86400.0)
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,10 @@ Journal records (``journal.jsonl`` in the run directory, one JSON object per lin
 - ``reflex``: ``waypoint`` being approached, ``errors`` (flag names), ``time_s``, ``detail``.
 - ``recovery``: ``q_after`` (rad), ``time_s``.
 - ``failed``: ``waypoint`` not imaged because of a reflex (or no path back into the plan).
+- ``fault``: a scheduled fault of a simulated box fired: ``index`` (in ``[[faults]]``), ``kind``,
+  ``due_s`` and ``fired_s`` (box time), ``detail``, ``motions``. A resumed run hands these back
+  to the box (``ArmDriver.restore_faults``), so no fault fires twice.
+- ``user_stop`` / ``user_stop_released``: the user stop held the arm (``waypoint``, ``time_s``).
 - ``done``: counts; a run with ``done`` is complete.
 
 Each way-point gets exactly one ``exposure`` (with use=true) or one ``failed`` record, even
@@ -38,9 +42,9 @@ from typing import Callable, Optional
 import numpy as np
 import tomli_w
 
-from drivers.base import ArmDriver
+from drivers.base import ArmDriver, FaultProgress, FiredFault, RobotMode
 from drivers.config import Scenario
-from drivers.errors import ArmError, MotionAborted
+from drivers.errors import ArmError, MotionAborted, RecoveryFailed, UserStopped
 from drivers.robot_model import home_rad, limits_for
 from hil.journal import Journal, read_journal
 from hil.plan_store import Plan
@@ -152,18 +156,67 @@ class Acquisition:
         self.detector = detector  # a drivers.detector.Detector, or None: no images
         self.pool = pool  # a hil.projections.CalibrationPool, or None: no calibration
         self._next_exposure = 0
+        self._faults_journaled: set[int] = set()
+        self._motions = 0  # motions the box has started, across resumed sessions
 
     # -------------------------------------------------------------- motions
-    def _move(self, path: np.ndarray) -> None:
+    def _move(self, journal: Journal, waypoint: int, path: np.ndarray) -> None:
         """Time ``path`` piece by piece and execute it, guarded by the monitor if there is one.
         Raises MotionAborted on a reflex and MonitorStopped when the monitor braked the arm."""
         traj = time_path(path, self.limits, self.scenario.speed_factor)
-        if self.guard is None:
-            self.arm.execute(traj)
-            return
-        res = self.arm.execute(traj, self.guard.condition(traj))
+        self._await_release(journal, waypoint)
+        try:
+            if self.guard is None:
+                self.arm.execute(traj)
+                return
+            res = self.arm.execute(traj, self.guard.condition(traj))
+        finally:
+            self._sync_faults(journal)
         if not res.completed:
             raise MonitorStopped(res.stop_reason or "stopped", self.guard.last_decision)
+
+    # -------------------------------------------------------------- faults and the user stop
+    def _sync_faults(self, journal: Journal) -> None:
+        """Journal the simulated box's faults that fired since the last look (none on a real box)."""
+        progress = self.arm.fault_progress()
+        if progress is None:
+            return
+        self._motions = progress.motions
+        for f in progress.fired:
+            if f.index not in self._faults_journaled:
+                journal.write("fault", index=f.index, kind=f.kind, due_s=f.due_s, fired_s=f.fired_s,
+                              detail=f.detail, motions=progress.motions)
+                self._faults_journaled.add(f.index)
+
+    def _restore_faults(self, records: list[dict]) -> None:
+        """On resume: the box's clock, motion count and fired faults go on from the journal."""
+        fired = [FiredFault(int(r["index"]), str(r["kind"]), float(r["due_s"]), float(r["fired_s"]),
+                            str(r.get("detail", ""))) for r in records if r["type"] == "fault"]
+        times = [float(r["time_s"]) for r in records if isinstance(r.get("time_s"), (int, float))]
+        motions = max((int(r["motions"]) for r in records if isinstance(r.get("motions"), int)), default=0)
+        self._faults_journaled = {f.index for f in fired}
+        self._motions = motions
+        if fired or motions or times:
+            self.arm.restore_faults(FaultProgress(max(times, default=0.0), motions, tuple(fired)))
+
+    def _await_release(self, journal: Journal, waypoint: int) -> None:
+        """If the user stop holds the arm, wait for its release (``run.user_stop_wait_s``);
+        raises RunError (the run stops, resumable) when it is not released in time."""
+        st = self.arm.read_state()
+        if st.robot_mode != RobotMode.USER_STOPPED:
+            return
+        t0, limit = st.time_s, self.scenario.run.user_stop_wait_s
+        journal.write("user_stop", waypoint=waypoint, time_s=t0, motions=self._motions)
+        self.log(f"  user stop pressed on the way to way-point {waypoint}: waiting up to {limit:g} s for its release")
+        while st.robot_mode == RobotMode.USER_STOPPED:
+            if st.time_s - t0 >= limit:
+                journal.write("aborted", reason=f"user stop not released within run.user_stop_wait_s = {limit:g} s")
+                raise RunError(f"the user stop was not released within run.user_stop_wait_s = {limit:g} s; run "
+                               f"stopped (everything so far is in the journal; hil run --resume continues)")
+            self.arm.wait(min(0.1, max(limit - (st.time_s - t0), 1e-3)))
+            st = self.arm.read_state()
+        journal.write("user_stop_released", waypoint=waypoint, time_s=st.time_s, waited_s=st.time_s - t0)
+        self._sync_faults(journal)
 
     def _move_to(self, journal: Journal, waypoint: int, target: np.ndarray,
                  path: Optional[np.ndarray] = None) -> None:
@@ -175,11 +228,17 @@ class Acquisition:
                 if path is None:
                     raise NoPath(f"no collision-free path to {'homing' if waypoint < 0 else waypoint}")
             try:
-                self._move(path)
+                self._move(journal, waypoint, path)
                 return
             except MonitorStopped as stop:
                 self._after_stop(journal, waypoint, stop)
                 path = None  # resume from where the arm came to rest
+            except UserStopped as stop:  # braked, no error: once released, go on to the same target
+                self.log(f"  user stop on the way to way-point {waypoint}: {stop.detail}")
+                self._await_release(journal, waypoint)
+                if self.arm.read_state().current_errors:
+                    raise
+                path = None
         raise RunError(f"more than {MAX_STOPS_PER_TARGET} monitor stops on the way to way-point {waypoint}")
 
     def _after_stop(self, journal: Journal, waypoint: int, stop: MonitorStopped) -> None:
@@ -261,11 +320,13 @@ class Acquisition:
     def _expose(self, journal: Journal, waypoint: int, homing: bool) -> None:
         exposure_s = self.scenario.run.exposure_s
         self.arm.wait(exposure_s)
+        self._sync_faults(journal)
         st = self.arm.read_state()
         q_cmd = self.home if homing else self.plan.q[waypoint]
         fields = dict(waypoint=waypoint, homing=homing, use=not homing, time_s=st.time_s,
                       q_cmd=q_cmd, q_meas=st.q, sensor_pose=self.kin.sample_pose(st.q),
-                      direction=(self.plan.directions[waypoint] if waypoint >= 0 else [np.nan] * 3))
+                      direction=(self.plan.directions[waypoint] if waypoint >= 0 else [np.nan] * 3),
+                      motions=self._motions)
         name = None
         if self.detector is not None:
             from hil.projections import write_projection
@@ -292,25 +353,40 @@ class Acquisition:
             journal.write("calibration", exposure=index, **res)
         return len(done)
 
-    def _recover(self, journal: Journal, waypoint: int, exc: MotionAborted) -> None:
+    def _journal_reflex(self, journal: Journal, waypoint: int, exc: MotionAborted) -> None:
         journal.write("reflex", waypoint=waypoint, errors=list(exc.errors.names), time_s=exc.time_s,
-                      detail=exc.detail)
+                      detail=exc.detail, motions=self._motions)
         self.log(f"  reflex on the way to way-point {waypoint}: {exc.errors} ({exc.detail})")
+
+    def _return_home(self, journal: Journal, waypoint: int) -> None:
+        """After a reflex on the way to ``waypoint``: recover, move to homing, expose there (not
+        for use) and record ``waypoint`` as failed."""
         for attempt in range(3):
-            self.arm.automatic_error_recovery()
-            st = self.arm.read_state()
-            journal.write("recovery", q_after=st.q, time_s=st.time_s)
+            self._await_release(journal, waypoint)
             try:
-                self._move_to(journal, -1, self.home)
+                self.arm.automatic_error_recovery()
+            except RecoveryFailed:
+                # the user stop pressed during the recovery holds the arm: wait, then go on
+                self._sync_faults(journal)
+                if self.arm.read_state().robot_mode != RobotMode.USER_STOPPED:
+                    raise
+                self._await_release(journal, waypoint)
+                if self.arm.read_state().current_errors:
+                    self.arm.automatic_error_recovery()
+            self._sync_faults(journal)
+            st = self.arm.read_state()
+            journal.write("recovery", q_after=st.q, time_s=st.time_s, motions=self._motions)
+            try:
+                if not np.allclose(st.q, self.home, atol=1e-5):
+                    self._move_to(journal, -1, self.home)
             except NoPath:
                 raise ArmError(f"no collision-free path from the recovered pose {np.round(st.q, 4).tolist()} "
                                f"to homing; stopping the run") from None
             except MotionAborted as again:
-                journal.write("reflex", waypoint=-1, errors=list(again.errors.names), time_s=again.time_s,
-                              detail=again.detail)
+                self._journal_reflex(journal, -1, again)
                 continue
             self._expose(journal, -1, homing=True)
-            journal.write("failed", waypoint=waypoint, reason="reflex")
+            journal.write("failed", waypoint=waypoint, reason="reflex", motions=self._motions)
             return
         raise ArmError("three reflexes in a row on the way to homing; stopping the run")
 
@@ -326,17 +402,26 @@ class Acquisition:
         done = recorded_waypoints(records)
         order = [int(i) for i in plan.order]
         reflexes = sum(1 for r in records if r["type"] == "reflex")
-        todo = [k for k, i in enumerate(order) if i not in done]
+        # a reflex whose recovery a kill interrupted: its way-point is failed once the arm is home
+        interrupted = list(dict.fromkeys(int(r["waypoint"]) for r in records if r["type"] == "reflex"
+                                         and int(r["waypoint"]) >= 0 and int(r["waypoint"]) not in done))
+        todo = [k for k, i in enumerate(order) if i not in done and i not in interrupted]
         exposures = [r for r in records if r["type"] == "exposure" and "exposure" in r]
         self._next_exposure = 1 + max((int(r["exposure"]) for r in exposures), default=-1)
+        if records:
+            self._restore_faults(records)
         with Journal(journal_path) as journal:
             journal.write("start", scenario=self.scenario.name, env_id=plan.env_id, request_id=plan.request_id,
-                          resumed=resume, remaining=len(todo), time_s=self.arm.read_state().time_s)
+                          resumed=resume, remaining=len(todo), time_s=self.arm.read_state().time_s,
+                          motions=self._motions)
             if self.pool is not None:  # exposures a killed run did not calibrate
                 calibrated = {int(r["exposure"]) for r in records if r["type"] == "calibration"}
                 for r in exposures:
                     if int(r["exposure"]) not in calibrated and (self.run_dir / r["image"]).exists():
                         self.pool.submit(int(r["exposure"]), r["image"], np.asarray(r["reported_pose"]))
+            for wp in interrupted:
+                self.log(f"  way-point {wp}: the recovery from its reflex was interrupted; finishing it (homing)")
+                self._return_home(journal, wp)
             on_plan = False  # is the arm where the plan's next piece starts?
             prev_k = None
             with Progress("run", len(todo), self.progress) as bar:
@@ -345,9 +430,9 @@ class Acquisition:
                     piece = plan.pieces[k]
                     q_now = self.arm.read_state().q
                     # (1e-5 rad: the FCI state carries float32 joint positions)
-                    if (on_plan and prev_k == k - 1) or (k == 0 and np.allclose(q_now, plan.start_q, atol=1e-5)):
+                    if ((on_plan and prev_k == k - 1) or k == 0) and np.allclose(q_now, piece.waypoints[0], atol=1e-5):
                         path = piece.waypoints
-                    else:  # after a recovery or on resume: plan into the original plan
+                    else:  # after a recovery, on resume, or off the plan's pose: plan into the original plan
                         path = None
                     try:
                         self._move_to(journal, wp, plan.q[wp], path)
@@ -358,11 +443,12 @@ class Acquisition:
                         bar.update()
                         continue
                     except MotionAborted as exc:
+                        self._journal_reflex(journal, wp, exc)  # journaled first: a resumed run finishes it
                         reflexes += 1
                         if reflexes > self.scenario.run.max_recoveries:
                             raise ArmError(f"more than run.max_recoveries = {self.scenario.run.max_recoveries} "
-                                           f"reflexes; stopping the run") from exc
-                        self._recover(journal, wp, exc)
+                                           f"reflexes; stopping the run (hil run --resume continues)") from exc
+                        self._return_home(journal, wp)
                         on_plan = False
                         bar.update()
                         continue
@@ -378,6 +464,7 @@ class Acquisition:
             done = recorded_waypoints(records)
             executed = sum(1 for r in records if r["type"] == "exposure" and r.get("use"))
             failed = sum(1 for r in records if r["type"] == "failed")
+            reflexes = sum(1 for r in records if r["type"] == "reflex")  # homing reflexes too, across resumes
             complete = all(i in done for i in order)
             journal.write("done", planned=len(order), executed=executed, failed=failed, reflexes=reflexes,
                           monitor_stops=self.stops)

@@ -173,7 +173,10 @@ def test_run_with_reflex_recovers_via_homing_and_resumes_at_the_next_waypoint(tm
     homing = recs[i_reflex + 2]
     assert homing["type"] == "exposure" and homing["homing"] and not homing["use"]
     np.testing.assert_allclose(homing["q_meas"], np.radians(sc.robot.home_deg), atol=1e-9)
-    assert recs[i_reflex + 3] == {"type": "failed", "waypoint": order[3], "reason": "reflex"}
+    assert {k: recs[i_reflex + 3][k] for k in ("type", "waypoint", "reason")} == {
+        "type": "failed", "waypoint": order[3], "reason": "reflex"}
+    (fault,) = [r for r in recs if r["type"] == "fault"]  # the injected reflex, journaled once
+    assert fault["index"] == 0 and fault["kind"] == "reflex" and kinds.index("fault") == i_reflex - 1
     nxt = recs[i_reflex + 4]
     assert nxt["type"] == "exposure" and nxt["waypoint"] == order[4] and nxt["use"]
     np.testing.assert_allclose(nxt["q_meas"], plan.q[order[4]], atol=1e-9)  # back on the original plan
@@ -216,6 +219,16 @@ output_dir = "{tmp_path / 'runs'}"
 exposure_s = 0.05
 [sim]
 realtime = true
+[[faults]]
+kind = "reflex"
+reflex = "joint_reflex"
+motion = 2
+after_s = 0.2
+[[faults]]
+kind = "reflex"
+reflex = "cartesian_reflex"
+motion = 30
+after_s = 0.1
 """)
     cmd = [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -255,6 +268,13 @@ realtime = true
     assert sorted(exposed + failed) == sorted(order)  # every way-point exactly once
     assert len(exposed) == len(set(exposed))
     assert sum(1 for r in recs if r["type"] == "start") == 2 and recs[-1]["type"] == "done"
+    # each scheduled fault fired once: the first before the kill (not repeated by the resumed
+    # session, whose box goes on from the journal's clock and motion count), the second after it
+    faults = [r for r in recs if r["type"] == "fault"]
+    assert sorted(r["index"] for r in faults) == [0, 1], faults
+    start2 = [i for i, r in enumerate(recs) if r["type"] == "start"][1]
+    assert recs.index(faults[0]) < start2 < recs.index(faults[1])
+    assert sum(1 for r in recs if r["type"] == "reflex") == 2 and len(failed) == 2
     assert (journal.parent / "coverage.png").stat().st_size > 10_000
     # images: numbered 0..n-1 across the kill, each on disk and calibrated (the resumed run
     # calibrates what the killed one did not get to)
