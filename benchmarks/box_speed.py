@@ -96,7 +96,7 @@ def main() -> int:
             rtfs.append(rtf)
             print(f"  {label:18s} run {k + 1}/{args.runs}: {wall:.3f} s wall, rtf {rtf:.1f}", flush=True)
         rows.append((label, statistics.median(rtfs), min(rtfs), max(rtfs)))
-    print(f"\n| checks | median RTF | min | max |\n|---|---|---|---|")
+    print("\n| checks | median RTF | min | max |\n|---|---|---|---|")
     for label, med, lo, hi in rows:
         print(f"| {label} | {med:.1f}x | {lo:.1f}x | {hi:.1f}x |")
     lab.close()

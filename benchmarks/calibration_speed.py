@@ -186,7 +186,7 @@ def main(argv=None) -> int:
     pts = sample_volume_points(scenario)
     centre = on.helix.mean(axis=0)
     acc = {key: [] for key in ("reproj", "reproj0", "across", "along", "rot", "across0", "along0", "rot0")}
-    for (_, _, reported, true), r in zip(views, results_on):
+    for (_, _, reported, true), r in zip(views, results_on, strict=True):
         if not r.ok:
             continue
         acc["reproj"].append(reprojection_error_px(p, r.pose, true, pts).max())

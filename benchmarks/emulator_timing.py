@@ -149,7 +149,7 @@ class Emulator:
 
     def start(self, timeout_s: float = 60.0) -> "Emulator":
         rng = random.Random(time.time_ns() ^ os.getpid())
-        for attempt in range(5):
+        for _attempt in range(5):
             self.host = f"127.{rng.randint(100, 250)}.{rng.randint(0, 255)}.{rng.randint(1, 254)}"
             out = self.logdir / f"{self.tag}.out"
             cmd = [sys.executable, "-m", "sim.fci_server", "--config", str(self.config), "--set", "faults=[]",

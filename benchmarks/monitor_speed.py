@@ -93,7 +93,7 @@ def render_frames(scenario: Scenario, monitor: CollisionMonitor, size, capsules:
         if capsules:
             draw_capsule_arm(lab, monitor, q)
         out = []
-        for i, (pos, target) in enumerate(zip(cams.positions_m, cams.look_at_m)):
+        for i, (pos, target) in enumerate(zip(cams.positions_m, cams.look_at_m, strict=True)):
             pose = camera_pose_look_at(pos, target)
             z = render_depth(lab, pose, k)
             hit = z > 0
@@ -109,7 +109,8 @@ def trajectory(scenario: Scenario) -> np.ndarray:
     home = home_rad(scenario)
     swing = np.array([0.4, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0])
     stops = [home, home + swing, home - swing, home + swing, home - swing, home]
-    parts = [time_segment(a, b, lim, scenario.speed_factor).sample().positions for a, b in zip(stops[:-1], stops[1:])]
+    parts = [time_segment(a, b, lim, scenario.speed_factor).sample().positions
+             for a, b in zip(stops[:-1], stops[1:], strict=True)]
     return np.vstack([parts[0]] + [p[1:] for p in parts[1:]])
 
 

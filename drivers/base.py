@@ -193,9 +193,11 @@ class ArmDriver(ABC):
         """Continue a killed run's fault schedule (``hil run --resume``): the clock and motion
         count go on from ``progress`` and its fired faults do not act again. A backend with
         no schedule ignores it."""
+        return None
 
     def close(self) -> None:
         """Release the connection; the default does nothing."""
+        return None
 
     def __enter__(self) -> "ArmDriver":
         return self

@@ -85,7 +85,7 @@ class ErrorFlags:
 
     @property
     def names(self) -> tuple[str, ...]:
-        return tuple(n for n, b in zip(ERROR_NAMES, self.bits) if b)
+        return tuple(n for n, b in zip(ERROR_NAMES, self.bits, strict=True) if b)
 
     def __bool__(self) -> bool:
         return any(self.bits)
@@ -94,7 +94,7 @@ class ErrorFlags:
         return self.bits[ERROR_INDEX[name]]
 
     def __or__(self, other: "ErrorFlags") -> "ErrorFlags":
-        return ErrorFlags(tuple(a or b for a, b in zip(self.bits, other.bits)))
+        return ErrorFlags(tuple(a or b for a, b in zip(self.bits, other.bits, strict=True)))
 
     def __str__(self) -> str:
         return "[" + ", ".join(self.names) + "]" if self else "[]"

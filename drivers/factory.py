@@ -48,7 +48,7 @@ def make_cameras(scenario: Scenario, arm=None) -> list[DepthCamera]:
     cfg = scenario.cameras
     if cfg.backend == "none":
         return []
-    poses = [camera_pose_look_at(p, t) for p, t in zip(cfg.positions_m, cfg.look_at_m)]
+    poses = [camera_pose_look_at(p, t) for p, t in zip(cfg.positions_m, cfg.look_at_m, strict=True)]
     if cfg.backend == "sim":
         from drivers.sim_depth_camera import SimDepthCamera, camera_seed
 
@@ -82,7 +82,7 @@ def make_cameras(scenario: Scenario, arm=None) -> list[DepthCamera]:
         serials = pick_serials(cfg.serials, len(poses))
         cams: list = []
         try:
-            for k, (pose, serial) in enumerate(zip(poses, serials)):
+            for k, (pose, serial) in enumerate(zip(poses, serials, strict=True)):
                 cams.append(RealSenseCamera(f"camera{k}", serial, pose, cfg))
         except BaseException:
             for c in cams:

@@ -361,7 +361,7 @@ class Acquisition:
     def _return_home(self, journal: Journal, waypoint: int) -> None:
         """After a reflex on the way to ``waypoint``: recover, move to homing, expose there (not
         for use) and record ``waypoint`` as failed."""
-        for attempt in range(3):
+        for _attempt in range(3):
             self._await_release(journal, waypoint)
             try:
                 self.arm.automatic_error_recovery()

@@ -257,7 +257,7 @@ def plot_profiles(path: Path, result: dict) -> None:
     profs = result["metrics"]["profiles"]
     fig, axes = plt.subplots(len(profs), 1, figsize=(8, 2.8 * len(profs)), dpi=100, squeeze=False)
     colours = {"circular": "tab:blue", "spherical": "tab:red"}
-    for ax, p in zip(axes[:, 0], profs):
+    for ax, p in zip(axes[:, 0], profs, strict=True):
         s = np.asarray(p["s_mm"])
         ax.plot(s, p["truth"], color="0.6", lw=1.2, label="ground truth")
         for name, v in p["values"].items():

@@ -12,7 +12,6 @@ import dataclasses
 import shutil
 from pathlib import Path
 
-import numpy as np
 
 from drivers.config import Scenario
 from hil.planner import plan_acquisition

@@ -260,7 +260,7 @@ def _calibrated_views(run_dir: Path, detector: ConeBeamGeometry, n: int) -> list
     pv = MM_PER_M * float(np.linalg.norm(detector.v_m))
     probe = np.array([[x, y, z] for x in (-20.0, 20.0) for y in (-20.0, 20.0) for z in (-20.0, 20.0)])
     views = []
-    for k, (p, m) in enumerate(zip(params, mats)):
+    for k, (p, m) in enumerate(zip(params, mats, strict=True)):
         g = _object_view(view_vectors_from_rtk(p, pu, pv), detector.cols, detector.rows)
         try:
             ours = project(projection_matrix(g, np.eye(4)), probe)
@@ -795,7 +795,7 @@ def reconstruct_fdk(stack: Stack, grid: Grid, hann_cut: float, work_dir: Path, l
         log(f"  warning: {w}")
     out = np.empty((len(turned), turned[0].rows, turned[0].cols), np.float32)
     with Progress("resample", len(turned), progress) as bar:
-        for k, (v, t) in enumerate(zip(stack.views, turned)):
+        for k, (v, t) in enumerate(zip(stack.views, turned, strict=True)):
             out[k] = resample_to(stack.projections[k], rotate_view(v, FDK_FRAME), t)
             bar.update()
     xml = Path(work_dir) / "geometry.xml"
@@ -858,12 +858,13 @@ def prepare(run: RunViews, binnings: Sequence[int], with_weights: bool, log: Log
     with Progress("load", len(run.images), progress) as bar:
         for k, name in enumerate(run.images):
             pk, wk = line_integrals(_read_image(run.run_dir, name, run.detector), flat)
-            for b, p, w in zip(binnings, ps, ws):
+            for b, p, w in zip(binnings, ps, ws, strict=True):
                 p[k] = bin_image(pk, b)
                 if w is not None:
                     w[k] = bin_image(wk, b)
             bar.update()
-    stacks = [Stack(p, w, tuple(binned_geometry(v, b) for v in run.views)) for b, p, w in zip(binnings, ps, ws)]
+    stacks = [Stack(p, w, tuple(binned_geometry(v, b) for v in run.views))
+              for b, p, w in zip(binnings, ps, ws, strict=True)]
     facts = {"flats": n_flats, "flat_field": how, "projection_px": [shapes[0].cols, shapes[0].rows],
              "line_integral_max": float(ps[0].max()), "line_integral_median": float(np.median(ps[0]))}
     return stacks, facts

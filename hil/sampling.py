@@ -115,7 +115,7 @@ def sample_waypoints(traj: TrajectoryConfig) -> tuple[Waypoint, ...]:
     else:
         raise ValueError(f"trajectory.kind = {traj.kind!r}: allowed 'spherical', 'circular'")
     out = []
-    for i, (p, d) in enumerate(zip(pixels, dirs)):
+    for i, (p, d) in enumerate(zip(pixels, dirs, strict=True)):
         d = np.array(d, dtype=float)
         d /= np.linalg.norm(d)
         d.setflags(write=False)

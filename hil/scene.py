@@ -251,7 +251,7 @@ class PlanningScene:
         pts = np.ones((n, 4, 3))  # homogeneous p0, p1, midpoint per capsule, in the link frame
         pts[:, :3, 0], pts[:, :3, 1], pts[:, :3, 2] = p0s, p1s, 0.5 * (p0s + p1s)
         self._cap_pts = pts
-        self._cap_local = np.array([capsule_frame(a, b) for a, b in zip(p0s, p1s)])  # (n, 4, 4)
+        self._cap_local = np.array([capsule_frame(a, b) for a, b in zip(p0s, p1s, strict=True)])  # (n, 4, 4)
         radius = np.array([c.radius_m for c in caps])
         self._r_obs = radius + pad
         self._r_self = radius + self.self_collision_padding_m
@@ -279,7 +279,7 @@ class PlanningScene:
         # fcl objects: three capsule sets (obstacle padding, self padding, none) and the boxes
         def capsule_objects(radii: np.ndarray) -> list[fcl.CollisionObject]:
             return [fcl.CollisionObject(fcl.Capsule(float(r), float(2 * h)), fcl.Transform())
-                    for r, h in zip(radii, half_len)]
+                    for r, h in zip(radii, half_len, strict=True)]
         self._fc_obs = capsule_objects(self._r_obs)
         self._fc_self = capsule_objects(self._r_self)
         self._fc_bare = capsule_objects(radius)
@@ -342,7 +342,7 @@ class PlanningScene:
         the capsule's frame plus its farther end point (triangle inequality)."""
         lengths = [float(np.linalg.norm(xyz)) for xyz, _ in JOINT_ORIGINS]  # frame m+1's origin in frame m
         out = np.empty(len(p0s))
-        for c, (a, b) in enumerate(zip(p0s, p1s)):
+        for c, (a, b) in enumerate(zip(p0s, p1s, strict=True)):
             k = int(self._cap_link[c])
             chain = lengths[0] if k == 0 else sum(lengths[1:k])
             out[c] = chain + max(float(np.linalg.norm(a)), float(np.linalg.norm(b)))
@@ -524,7 +524,7 @@ class PlanningScene:
                 cap, o = self.capsules[c], self.obstacles[k]
                 what = "the X-ray beam box" if o.kind == "beam" else o.kind
                 return f"{_link_name(cap.link)} ({cap.name}) vs {o.name} ({what}, padding {o.padding_m:g} m)"
-        for i, j in zip(self._self_i, self._self_j):
+        for i, j in zip(self._self_i, self._self_j, strict=True):
             if fcl.collide(self._fc_self[i], self._fc_self[j], self._creq) > 0:
                 ci, cj = self.capsules[i], self.capsules[j]
                 return (f"{_link_name(ci.link)} ({ci.name}) vs {_link_name(cj.link)} ({cj.name}): self-collision "

@@ -36,7 +36,6 @@ a call runs would shift the seeds (the lock covers only calls of this module).
 from __future__ import annotations
 
 import hashlib
-import math
 import threading
 import time
 from dataclasses import dataclass

@@ -298,7 +298,7 @@ class CollisionMonitor:
 
         # (b)..(e) per frame: cloud, static, self
         kept = []
-        for f, qf in zip(frames, q_frames):
+        for f, qf in zip(frames, q_frames, strict=True):
             t0 = time.perf_counter()
             try:
                 pts = self._frame_points(f)
@@ -432,7 +432,7 @@ class CollisionMonitor:
         keep = np.ones(cols.shape[1], dtype=bool)
         m = self.config.static_margin_m
         x, y, z = cols
-        for lo, hi in zip(self.static_lo, self.static_hi):
+        for lo, hi in zip(self.static_lo, self.static_hi, strict=True):
             cand = np.flatnonzero((z >= lo[2] - m) & (z <= hi[2] + m) & (x >= lo[0] - m) & (x <= hi[0] + m)
                                   & (y >= lo[1] - m) & (y <= hi[1] + m))
             if len(cand) == 0:
@@ -544,7 +544,7 @@ class CollisionMonitor:
             if len(cloud):
                 ax.scatter(cloud[:, ax_i], cloud[:, ax_j], s=1, c="0.6", linewidths=0)
             if decision.capsules is not None:
-                for (p0, p1), r in zip(decision.capsules, self.body.radii):
+                for (p0, p1), r in zip(decision.capsules, self.body.radii, strict=True):
                     outline = _capsule_outline(p0[[ax_i, ax_j]], p1[[ax_i, ax_j]], r)
                     ax.fill(outline[:, 0], outline[:, 1], color="tab:blue", alpha=0.15, lw=0)
                     ax.plot(outline[:, 0], outline[:, 1], "-", color="tab:blue", lw=0.8, alpha=0.6)

@@ -141,7 +141,7 @@ class ArmErrorModel:
         frames = self._frames(np.asarray(q, float) + self.joint_offsets_rad, self.origins)
         # centres of mass in the lab: links 1..7 in their frames, hand and payload in the flange
         hosts = list(range(1, 8)) + [8, 8]
-        com = np.array([(frames[h] @ np.append(c, 1.0))[:3] for h, c in zip(hosts, self.coms_local_m)])
+        com = np.array([(frames[h] @ np.append(c, 1.0))[:3] for h, c in zip(hosts, self.coms_local_m, strict=True)])
         weight = self.masses_kg[:, None] * np.array([0.0, 0.0, -GRAVITY_M_S2])  # force (N) on each COM
         tau = np.zeros(7)
         for j in range(7):

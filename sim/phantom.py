@@ -30,7 +30,7 @@ here, rough to 10-20 %:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
