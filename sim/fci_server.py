@@ -43,10 +43,14 @@ Timing rules (checks are keyed to message ids, never to wall time):
   with wall time. The response of AutomaticErrorRecovery is sent when its motion has
   elapsed, as on the real box.
 
-Sessions. One client at a time. A second connection waits up to ``busy_grace_s`` for the
-first to leave (this absorbs the race of a client reconnecting right after closing), then is
-refused: its Connect is answered with status 2 (not in the protocol; libfranka reports
-"Protocol error during connection attempt") and the connection is closed. A client that
+Sessions. One client at a time. A new connection holds nothing until its Connect request
+has arrived: until then it is only read (every connection still in its handshake is served
+by the loop beside the session, so one that stalls blocks nobody), and one that has not sent
+a complete Connect within ``HANDSHAKE_TIMEOUT_S`` (2 s) is logged and closed. A client whose
+Connect arrives while another one is served waits up to ``busy_grace_s`` for the first to
+leave (this absorbs the race of a client reconnecting right after closing), then is refused:
+its Connect is answered with status 2 (not in the protocol; libfranka reports "Protocol error
+during connection attempt") and the connection is closed. A client that
 vanishes mid-motion (TCP closed) makes the box brake to rest (Idle); one that stops sending
 UDP commands ends in communication_constraints_violation (Reflex), exactly as the box rules
 say. Malformed TCP data (bad header, huge size field, truncated message, commands before
@@ -114,7 +118,22 @@ DEFAULT_FAULT_PORT = _EM.fault_port
 DEFAULT_MAX_COMMAND_LAG = _EM.max_command_lag
 DEFAULT_COMMAND_WINDOW_S = _EM.command_window_s
 DEFAULT_BUSY_GRACE_S = _EM.busy_grace_s
-DEFAULT_CONNECT_TIMEOUT_S = 5.0
+#: A new connection must complete its Connect request (header and payload) within this, s,
+#: or it is logged and closed. libfranka sends Connect right after the TCP connect, so a real
+#: client needs well under a millisecond (tens of ms when this machine is loaded); 2 s is a
+#: wide margin above that. A connection in its handshake blocks no other client, so the
+#: timeout only bounds how long a stalled one keeps its socket.
+HANDSHAKE_TIMEOUT_S = 2.0
+#: At most this many connections may be in their handshake at once; a new one beyond it
+#: closes the oldest (a flood of idle connections cannot exhaust the server's sockets, and
+#: their descriptors stay below select()'s limit of 1024).
+MAX_HANDSHAKES = 256
+#: Backlog of the listening socket (the kernel caps it at net.core.somaxconn, 4096 by
+#: default): a burst of connects while this process waits for a core must not overflow it,
+#: or the client's SYN is dropped and retried only 1 s later.
+LISTEN_BACKLOG = socket.SOMAXCONN
+#: At most this many connections are accepted per pass of the loop (the rest at the next).
+ACCEPT_BATCH = 64
 #: A tick that starts later than this after its due time restarts the 1 ms schedule from
 #: itself (s); smaller lateness (the loop's wake-up jitter) is absorbed by the next tick.
 LATE_RESTART_S = 0.25e-3
@@ -353,6 +372,9 @@ class _Session:
     peer: tuple[str, int]
     opened: float  # time.monotonic() of accept
     framer: fp.TcpFramer = field(default_factory=fp.TcpFramer)
+    inbox: list = field(default_factory=list)  # (Header, payload) received before it was served, Connect first
+    waiting_since: float = 0.0  # time.monotonic() when its Connect arrived
+    queued: bool = False  # its Connect arrived while another client was served
     udp_addr: Optional[tuple[str, int]] = None  # where states go, after Connect
     serial: int = 0
 
@@ -408,7 +430,8 @@ class FciServer:
             keeps that from being charged to the client.
         busy_grace_s: how long a second client waits for the first to leave before it is
             refused, s.
-        connect_timeout_s: a connection must send Connect within this, s.
+        handshake_timeout_s: a new connection must send a complete Connect within this, s, or
+            it is closed.
         lab: build the pybullet lab (contact reflexes, obstacle faults), as the in-process
             sim driver does; False runs the box without contacts.
 
@@ -419,7 +442,7 @@ class FciServer:
     def __init__(self, scenario: Scenario, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  fault_port: int = DEFAULT_FAULT_PORT, max_command_lag: int = DEFAULT_MAX_COMMAND_LAG,
                  command_window_s: float = DEFAULT_COMMAND_WINDOW_S, busy_grace_s: float = DEFAULT_BUSY_GRACE_S,
-                 connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S, lab: bool = True):
+                 handshake_timeout_s: float = HANDSHAKE_TIMEOUT_S, lab: bool = True):
         if not 0 <= port <= 65535:
             raise ValueError(f"port = {port}: must be in 0..65535")
         if not -1 <= fault_port <= 65535:
@@ -432,7 +455,7 @@ class FciServer:
         self.host, self.port, self.fault_port = host, port, fault_port
         self.max_command_lag = int(max_command_lag)
         self.command_window_s = float(command_window_s)
-        self.busy_grace_s, self.connect_timeout_s = float(busy_grace_s), float(connect_timeout_s)
+        self.busy_grace_s, self.handshake_timeout_s = float(busy_grace_s), float(handshake_timeout_s)
         self._lab = None
         if lab:
             from sim.lab import Lab
@@ -452,7 +475,8 @@ class FciServer:
         self._udp: Optional[socket.socket] = None
         self._fault: Optional[socket.socket] = None
         self.session: Optional[_Session] = None
-        self._waiting: list[_Session] = []
+        self._handshaking: dict[socket.socket, _Session] = {}  # accepted, no complete Connect yet (oldest first)
+        self._waiting: list[_Session] = []  # sent Connect, wait for control (oldest first)
         self._serial = 0
         self.motion: Optional[_Motion] = None
         self._latest_cmd: Optional[fp.RobotCommand] = None
@@ -512,7 +536,7 @@ class FciServer:
                               + (" (another FCI server or robot emulator is running there; libfranka always "
                                  "uses port 1337, so give this server its own loopback address, e.g. "
                                  "--host 127.0.0.2)" if exc.errno == 98 else "")) from None
-            ls.listen(4)
+            ls.listen(LISTEN_BACKLOG)
             ls.setblocking(False)
             self._listen = ls
             self.port = ls.getsockname()[1]
@@ -560,10 +584,10 @@ class FciServer:
                    else MotionOutcome("stopped", 0))
             self._send_move_final(out, fp.MoveStatus.ABORTED)
         self.motion = None
-        for s in [self.session] + self._waiting:
+        for s in [self.session] + self._waiting + list(self._handshaking.values()):
             if s is not None:
                 _close_quietly(s.sock)
-        self.session, self._waiting = None, []
+        self.session, self._waiting, self._handshaking = None, [], {}
         for sock in (self._listen, self._udp, self._fault):
             if sock is not None:
                 _close_quietly(sock)
@@ -583,7 +607,7 @@ class FciServer:
             # the sockets are served between every two ticks, also when ticks are overdue
             due = self._anchor + (self.box.cycle + 1) * DT
             timeout = min(max(due - time.monotonic(), 0.0), 0.05)
-            rlist = [s.sock for s in ([self.session] if self.session else [])]
+            rlist = [s.sock for s in ([self.session] if self.session else [])] + list(self._handshaking)
             rlist += [sock for sock in (self._udp, self._fault, self._listen) if sock is not None]
             try:
                 readable, _, _ = select.select(rlist, [], [], timeout)
@@ -596,6 +620,8 @@ class FciServer:
                     LOG.exception("[box t=%10.3f s] internal error handling a socket: %s", self.box.time_s, exc)
                     if self.session is not None and sock is self.session.sock:
                         self._end_session(f"internal error: {exc}")
+                    elif sock in self._handshaking:
+                        self._drop_handshake(self._handshaking[sock], f"internal error: {exc}")
             self._housekeeping()
             now = time.monotonic()
             due = self._anchor + (self.box.cycle + 1) * DT  # a handler may have moved the box's clock
@@ -618,16 +644,21 @@ class FciServer:
             self._read_fault()
         elif sock is self._listen:
             self._accept()
+        elif sock in self._handshaking:
+            self._read_handshake(self._handshaking[sock])
 
     def _housekeeping(self) -> None:
         now = time.monotonic()
-        s = self.session
-        if s is not None and s.udp_addr is None and now - s.opened > self.connect_timeout_s:
-            self._end_session(f"no Connect within {self.connect_timeout_s} s")
+        for h in list(self._handshaking.values()):
+            if now - h.opened > self.handshake_timeout_s:
+                self.warn(f"{h.name} sent no complete Connect within {self.handshake_timeout_s:g} s "
+                          f"(received {h.framer.describe_pending()}); closing the connection")
+                self._drop_handshake(h, "handshake timeout")
         if self.session is None:
             self._promote_waiting()
+        now = time.monotonic()
         for w in list(self._waiting):
-            if now - w.opened > self.busy_grace_s:
+            if now - w.waiting_since > self.busy_grace_s:
                 self._waiting.remove(w)
                 self._refuse(w)
         while self._deferred and self._anchor + self._deferred[0][0] * DT <= now:
@@ -919,47 +950,111 @@ class FciServer:
 
     # ------------------------------------------------------------------ TCP sessions
     def _accept(self) -> None:
+        """Accept the connections the listening socket holds (up to ACCEPT_BATCH, the rest at the
+        next pass); each one is in its handshake until its Connect arrives (``_read_handshake``)."""
         assert self._listen is not None
+        for _ in range(ACCEPT_BATCH):
+            try:
+                sock, peer = self._listen.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                self.warn(f"accept failed: {exc}")
+                return
+            try:
+                sock.setblocking(True)
+                sock.settimeout(1.0)
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            except OSError as exc:  # e.g. the peer reset it already
+                self.warn(f"cannot set up the connection from {peer[0]}:{peer[1]}: {exc}")
+                _close_quietly(sock)
+                continue
+            self._serial += 1
+            s = _Session(sock, peer[:2], time.monotonic(), serial=self._serial)
+            if len(self._handshaking) >= MAX_HANDSHAKES:
+                old = next(iter(self._handshaking.values()))
+                self.warn(f"{MAX_HANDSHAKES} connections without a complete Connect: closing the oldest, "
+                          f"{old.name}")
+                self._drop_handshake(old, "too many connections in their handshake")
+            self._handshaking[sock] = s
+            self.info(f"{s.name} connected")
+
+    def _drop_handshake(self, s: _Session, reason: str) -> None:
+        """Close a connection that has not sent its Connect yet."""
+        self._handshaking.pop(s.sock, None)
+        self.info(f"{s.name} disconnected: {reason}")
+        _close_quietly(s.sock)
+
+    def _read_handshake(self, s: _Session) -> None:
+        """Read a connection in its handshake. When its first message is complete and is a
+        Connect, it (with anything sent after it) goes to the queue of clients waiting for
+        control (``_promote_waiting`` serves it at once when no client is connected)."""
         try:
-            sock, peer = self._listen.accept()
-        except (BlockingIOError, InterruptedError):
+            data = s.sock.recv(65536)
+        except (BlockingIOError, InterruptedError, socket.timeout):
             return
         except OSError as exc:
-            self.warn(f"accept failed: {exc}")
+            self._drop_handshake(s, f"TCP receive failed: {exc}")
             return
-        sock.setblocking(True)
-        sock.settimeout(1.0)
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._serial += 1
-        s = _Session(sock, peer[:2], time.monotonic(), serial=self._serial)
-        if self.session is None:
-            self.session = s
-            self.info(f"{s.name} connected")
-        else:
-            self._waiting.append(s)
-            self.warn(f"{s.name} connected while {self.session.name} is being served: it waits up to "
-                      f"{self.busy_grace_s} s, then is refused")
+        if not data:
+            rest = s.framer.describe_pending()
+            if rest != "nothing":
+                self.warn(f"{s.name} closed the connection after sending {rest}")
+            self._drop_handshake(s, "connection closed by the client before Connect")
+            return
+        try:
+            messages = s.framer.feed(data)
+        except fp.ProtocolError as exc:
+            self.warn(f"{s.name} sent a malformed message: {exc}; closing the connection")
+            self._drop_handshake(s, "protocol error")
+            return
+        if not messages:
+            return
+        hdr = messages[0][0]
+        if hdr.command != fp.Command.CONNECT:
+            name = fp.Command(hdr.command).name if hdr.command in fp.Command._value2member_map_ else \
+                f"command id {hdr.command}"
+            self.warn(f"{s.name} sent {name} before Connect; closing the connection")
+            self._drop_handshake(s, "command before Connect")
+            return
+        del self._handshaking[s.sock]
+        s.inbox = messages
+        s.waiting_since = time.monotonic()
+        self._waiting.append(s)
+        if self.session is not None or len(self._waiting) > 1:
+            s.queued = True
+            busy = self.session.name if self.session is not None else "another client"
+            self.warn(f"{s.name} sent Connect while {busy} is being served: it waits up to "
+                      f"{self.busy_grace_s:g} s, then is refused")
 
     def _promote_waiting(self) -> None:
-        if self._waiting:
+        """Serve the oldest waiting client (none is connected): handle its Connect and what
+        came with it; repeat if that ended it at once (e.g. an incompatible version)."""
+        while self.session is None and self._waiting:
             s = self._waiting.pop(0)
-            s.opened = time.monotonic()
             self.session = s
-            self.info(f"{s.name} (waiting) is now served")
+            if s.queued:
+                self.info(f"{s.name} (waiting) is now served")
+            inbox, s.inbox = s.inbox, []
+            try:
+                for hdr, payload in inbox:
+                    if self.session is not s:
+                        break
+                    self._handle_message(s, hdr, payload)
+            except Exception as exc:  # noqa: BLE001 - the server must outlive any client
+                LOG.exception("[box t=%10.3f s] internal error serving %s: %s", self.box.time_s, s.name, exc)
+                if self.session is s:
+                    self._end_session(f"internal error: {exc}")
 
     def _refuse(self, s: _Session) -> None:
         """Answer a waiting client's Connect with the busy status and close it."""
-        try:
-            s.sock.setblocking(False)  # its Connect has long arrived, if it sent one
-            data = s.sock.recv(4096)
-            msgs = s.framer.feed(data) if data else []
-            for hdr, _ in msgs:
-                if hdr.command == fp.Command.CONNECT:
-                    s.sock.sendall(fp.pack_header(fp.Command.CONNECT, hdr.command_id, fp.HEADER_SIZE + 3)
-                                   + bytes([CONNECT_STATUS_BUSY]) + fp.VERSION.to_bytes(2, "little"))
-                    break
-        except (OSError, fp.ProtocolError):  # nothing sent (BlockingIOError), or gone
-            pass
+        hdr = s.inbox[0][0] if s.inbox else None
+        if hdr is not None and hdr.command == fp.Command.CONNECT:
+            try:
+                s.sock.sendall(fp.pack_header(fp.Command.CONNECT, hdr.command_id, fp.HEADER_SIZE + 3)
+                               + bytes([CONNECT_STATUS_BUSY]) + fp.VERSION.to_bytes(2, "little"))
+            except OSError:  # gone
+                pass
         self.warn(f"{s.name} refused: {self.session.name if self.session else 'another client'} is connected "
                   "(one client at a time)")
         _close_quietly(s.sock)
@@ -981,8 +1076,7 @@ class FciServer:
         self._deferred.clear()
         self._relay_box_events()
         self.info(f"{s.name} disconnected: {reason}")
-        _close_quietly(s.sock)
-        self._promote_waiting()
+        _close_quietly(s.sock)  # a waiting client is served by the next _housekeeping
 
     def _read_session(self) -> None:
         s = self.session
