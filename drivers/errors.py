@@ -130,7 +130,9 @@ class MotionAborted(ArmError):
         errors: the flags that ended the motion (libfranka's reflex_reason).
         time_s: box time of the first violating cycle, in s.
         cycle: index of that cycle within the motion (0 = first command).
-        log: the last cycles of state before the abort (see ``drivers.base.CycleLog``).
+        log: the last cycles of state before the abort where the backend has them (the sim
+            box's ``sim.box.CycleLog``), or None (the franka driver): consumers must
+            work without it.
         detail: a human-readable explanation (which joint, which value, which limit).
     """
 

@@ -57,7 +57,7 @@ __all__ = ["canonical_json", "sha256_hex", "environment_id", "request_id",
 
 #: Version tags hashed into the ids: bump them when what goes into an id changes.
 ENVIRONMENT_SCHEMA = "hil.environment/1"
-REQUEST_SCHEMA = "hil.request/1"
+REQUEST_SCHEMA = "hil.request/2"  # 2: the ordering optimises the leg from the start pose
 
 #: planning.* keys that do not change the plan (excluded from the request id).
 _PLANNING_NOT_HASHED = ("workers", "cache_dir")

@@ -10,7 +10,6 @@ from __future__ import annotations
 import gc
 import re
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -102,14 +101,14 @@ def test_stop_condition_and_stop_from_another_thread_brake_to_rest(arm):
     assert np.abs(arm.read_state().dq).max() < 1e-6
     assert min(seen) > 0.9
     q0 = arm.read_state().q
-    traj = time_path(np.array([q0, q0 - 3 * STEP]), LIM, 0.5)
+    traj = time_path(np.array([q0, q0 - 5 * STEP]), LIM, 0.5)
+    assert len(traj.positions) > 800  # the 0.4 s timer fires well inside the motion, even on a loaded machine
     timer = threading.Timer(0.4, arm.stop)
     timer.start()
-    t0 = time.monotonic()
     res = arm.execute(traj)
     timer.join()
     assert not res.completed and res.stop_reason == "stop() called"
-    assert time.monotonic() - t0 < 1e-3 * len(traj.positions)  # cut short
+    assert res.cycles < len(traj.positions)  # cut short: the box took fewer commands than the motion has
     st = arm.read_state()
     assert st.robot_mode.name == "IDLE" and np.abs(st.dq).max() < 1e-6
     assert arm.execute(time_path(np.array([st.q, home_rad(scenario("x"))]), LIM, 0.5)).completed
