@@ -164,7 +164,9 @@ class SimConfig:
 class BoxConfig:
     self_collision_check: bool = _f(True, "", "check self-collision on the box's internal model")
     contact_check: bool = _f(True, "", "estimate external torques from lab contacts and raise reflexes")
-    self_collision_margin_m: float = _f(0.01, "m", "inflation of the box's internal link capsules", 0.0, 0.2)
+    self_collision_margin_m: float = _f(0.01, "m",
+        "safety distance added to every radius of the box's self-collision model (Franka's published link "
+        "volumes and the holder's capsules): two volumes closer than twice this trip the box", 0.0, 0.2)
     self_collision_lookahead_s: float = _f(0.005, "s",
         "horizon of the constant-acceleration extrapolation the self-collision check looks at", 0.0, 0.1)
     limit_tolerance: float = _f(1e-6, "", "relative tolerance on velocity/acceleration/jerk limits", 0.0, 0.1)

@@ -6,7 +6,8 @@ real box checks: joint position limits (of the command and of the measured posit
 motion generator's velocity, acceleration and jerk limits, computed from backward finite
 differences of the commands (velocity_limits_violation, velocity_discontinuity,
 acceleration_discontinuity); the start pose of the first command; self-collision of the
-command extrapolated over a short horizon, on the box's own inflated capsule model;
+command extrapolated over a short horizon, on the box's own model (Franka's published
+self-collision volumes and the holder, each radius plus a safety distance: ``sim.franka_sc``);
 contact reflexes from external torques estimated from lab contacts; and missing commands,
 bridged by constant-acceleration extrapolation for ``box.bridge_cycles`` cycles before
 communication_constraints_violation.
@@ -36,7 +37,7 @@ from drivers.config import FaultConfig, Scenario
 from drivers.errors import ERROR_INDEX, NO_ERRORS, CommandRejected, ErrorFlags
 from drivers.robot_model import base_transform, forward_kinematics, home_rad, limits_for
 from sim.contacts import ContactModel, point_jacobian
-from sim.self_collision import SelfCollisionModel
+from sim.franka_sc import box_self_collision_model
 
 DT = 1e-3
 CHUNK = 1000  # cycles evaluated together
@@ -132,7 +133,9 @@ class ControllerBox:
         self.limits = limits_for(scenario.robot.model)
         self.rng = np.random.default_rng(scenario.seed)
         self.base = base_transform(scenario.lab.robot_base_xyz_m, math.radians(scenario.lab.robot_base_yaw_deg))
-        self.self_collision = SelfCollisionModel(scenario.holder, scenario.sample, cfg.self_collision_margin_m)
+        # the box's own model: Franka's published self-collision volumes and the holder,
+        # every radius plus the safety distance (not the planner's capsules)
+        self.self_collision = box_self_collision_model(scenario.holder, scenario.sample, cfg.self_collision_margin_m)
         self.self_collision_enabled = cfg.self_collision_check
         self.lab = lab
         self.contacts = (ContactModel(lab, scenario.holder, scenario.sample, self.base, cfg.contact_stiffness_n_per_m)
@@ -603,9 +606,12 @@ class ControllerBox:
             q_ext = meas[:e] + v[:e] * hz + 0.5 * a[:e] * hz * hz
             row, dist, pair = self.self_collision.first_collision(q_ext)
             if row >= 0:
+                na, nb = self.self_collision.last_pair_names
+                m = cfg.self_collision_margin_m
                 events.append((row, 8, "self_collision_avoidance_violation",
-                               f"links {pair[0]} and {pair[1]} (8 = holder) {-dist * 1000:.1f} mm into the "
-                               f"{cfg.self_collision_margin_m * 1000:.0f} mm margin, {hz * 1000:.0f} ms ahead"))
+                               f"links {pair[0]} and {pair[1]} (8 = holder): Franka's volumes {na} and {nb} "
+                               f"{(dist + 2 * m) * 1000:.2f} mm apart, closer than twice the {m * 1000:g} mm "
+                               f"safety distance, {hz * 1000:g} ms ahead"))
                 e = earliest(events)
 
         # external torques: contacts with the lab, injected forces, noise
