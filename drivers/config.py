@@ -260,8 +260,8 @@ class PlanningConfig:
     link_padding_m: float = _f(0.01, "m", "padding of the arm's capsules against lab obstacles and the beam",
                                0.0, 0.2)
     self_collision_padding_m: float = _f(0.02, "m",
-        "padding of each capsule for self-collision in planning (above box.self_collision_margin_m keeps "
-        "plans clear of the box's reflex)", 0.0, 0.2)
+        "padding of each capsule for self-collision in planning (the planner's own capsule model; the box "
+        "checks Franka's published volumes instead, see box.self_collision_margin_m)", 0.0, 0.2)
     ik_rolls: int = _f(12, "", "rolls about the beam axis tried per way-point (IK seeds)", 1, 360)
     ik_candidates: int = _f(6, "", "diverse valid IK solutions kept per way-point", 1, 64)
     check_step_rad: float = _f(0.01, "rad", "joint-space step at which straight segments are collision-checked",

@@ -181,8 +181,16 @@ def test_run_with_reflex_recovers_via_homing_and_resumes_at_the_next_waypoint(tm
     assert nxt["type"] == "exposure" and nxt["waypoint"] == order[4] and nxt["use"]
     np.testing.assert_allclose(nxt["q_meas"], plan.q[order[4]], atol=1e-9)  # back on the original plan
     exposed = [r["waypoint"] for r in recs if r["type"] == "exposure" and r["use"]]
-    assert sorted(exposed + [order[3]]) == sorted(order) and len(set(exposed)) == len(exposed)
-    assert summary.complete and summary.executed == len(order) - 1 and summary.reflexes == 1
+    failed = [r["waypoint"] for r in recs if r["type"] == "failed"]
+    assert sorted(exposed + failed) == sorted(order) and len(set(exposed)) == len(exposed)
+    # every other reflex is the box's own self-collision check on Franka's published volumes,
+    # where the planner's model (its own capsules) disagrees with it: the failure the paper's
+    # real box produced, rehearsed here (issue 12)
+    others = [r for r in recs if r["type"] == "reflex" and r is not recs[i_reflex]]
+    assert all(r["errors"] == ["self_collision_avoidance_violation"] and "links" in r["detail"] for r in others)
+    assert sorted(failed) == sorted([order[3]] + [r["waypoint"] for r in others])
+    assert len(others) <= 0.05 * len(order), f"{len(others)} box self-collision reflexes in {len(order)} way-points"
+    assert summary.complete and summary.executed == len(order) - 1 - len(others) and summary.reflexes == 1 + len(others)
 
 
 def _status(pid: int) -> dict:
