@@ -15,7 +15,7 @@ its own line. Top level, in this order::
 
     {
       "format":  "hil-plan",          # what this file is
-      "version": 1,                   # FORMAT_VERSION; other versions are rejected
+      "version": 2,                   # FORMAT_VERSION; other versions are rejected
       "sha256":  "<64 hex>",          # integrity: sha256 of canonical_json(document without "sha256")
       "meta": {
         "env_id":     "<64 hex>",     # hil.identifiers.environment_id
@@ -34,6 +34,8 @@ its own line. Top level, in this order::
         "status":     ["planned" | "unreachable_ik" | "unreachable_path", ...],   # N
         "q":          [[7 floats] | null, ...],   # N chosen configurations, rad; null = not planned
         "order":      [int, ...],           # M indices of the planned way-points, visiting order
+        "valid_counts": [int, ...],         # N valid IK configurations found per way-point (-1: unknown)
+        "clearance_m": [float | null, ...], # N clearance of the chosen configuration, m (null: none)
         "pieces": [                         # M pieces: start -> order[0] -> order[1] -> ...
           {"from": -1 | int,                # way-point index the piece leaves (-1: start_q)
            "to": int,                       # way-point index it reaches
@@ -89,7 +91,7 @@ __all__ = ["Piece", "Plan", "PlanFileError", "PlanCacheError", "STATUSES", "FORM
 log = logging.getLogger("hil.plan_store")
 
 FORMAT = "hil-plan"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: valid_counts and clearance_m per way-point
 #: Way-point statuses of a plan.
 STATUSES = ("planned", "unreachable_ik", "unreachable_path")
 #: Largest joint difference, rad, between the ends of consecutive pieces (and between a piece
@@ -180,6 +182,10 @@ class Plan:
         order: (M,) int indices of the planned way-points in visiting order.
         start_q: (7,) joint configuration the plan starts at, rad.
         pieces: M pieces, start -> order[0] -> order[1] -> ... -> order[M-1].
+        valid_counts: (N,) int, valid IK configurations the planner found per way-point (the
+            complete search: every valid grid configuration); -1 where unknown.
+        clearance_m: (N,) float, clearance of the chosen configuration in the planning scene,
+            m; NaN where not planned or unknown.
 
     Arrays are copied to read-only float64 / int64 / str arrays on construction. Equality is
     bitwise on every array.
@@ -196,10 +202,18 @@ class Plan:
     order: np.ndarray
     start_q: np.ndarray
     pieces: tuple[Piece, ...] = field(default=())
+    valid_counts: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    clearance_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
+        n = len(np.asarray(self.status))
+        if np.asarray(self.valid_counts).size == 0 and n:
+            object.__setattr__(self, "valid_counts", np.full(n, -1, dtype=np.int64))
+        if np.asarray(self.clearance_m).size == 0 and n:
+            object.__setattr__(self, "clearance_m", np.full(n, np.nan))
         for name, dtype in (("directions", np.float64), ("pixels", np.int64), ("q", np.float64),
-                            ("order", np.int64), ("start_q", np.float64)):
+                            ("order", np.int64), ("start_q", np.float64), ("valid_counts", np.int64),
+                            ("clearance_m", np.float64)):
             object.__setattr__(self, name, _frozen_array(getattr(self, name), dtype))
         object.__setattr__(self, "status", _frozen_array(self.status, str))
         if self.directions.size == 0:
@@ -230,7 +244,8 @@ class Plan:
         return (self.env_id == other.env_id and self.request_id == other.request_id
                 and self.created == other.created and self.kind == other.kind
                 and all(_same_array(getattr(self, n), getattr(other, n))
-                        for n in ("directions", "pixels", "status", "q", "order", "start_q"))
+                        for n in ("directions", "pixels", "status", "q", "order", "start_q", "valid_counts",
+                                  "clearance_m"))
                 and self.pieces == other.pieces)
 
     __hash__ = None  # type: ignore[assignment]
@@ -257,7 +272,8 @@ def check_plan(plan: Plan) -> list[str]:
         return p
     n = d.shape[0]
     for name, a, shape in (("pixels", px, (n,)), ("status", st, (n,)), ("q", q, (n, _N_JOINTS)),
-                           ("start_q", start, (_N_JOINTS,))):
+                           ("start_q", start, (_N_JOINTS,)), ("valid_counts", plan.valid_counts, (n,)),
+                           ("clearance_m", plan.clearance_m, (n,))):
         if a.shape != shape:
             p.append(f"{name} has shape {a.shape}, expected {shape} (N = {n} way-points)")
     if order.ndim != 1:
@@ -356,6 +372,8 @@ def _to_document(plan: Plan) -> dict:
             "status": plan.status.tolist(),
             "q": q_rows,
             "order": plan.order.tolist(),
+            "valid_counts": plan.valid_counts.tolist(),
+            "clearance_m": [None if not math.isfinite(c) else c for c in plan.clearance_m.tolist()],
             "pieces": [{"from": pc.from_index, "to": pc.to_index, "method": pc.method,
                         "durations_s": list(pc.durations_s), "waypoints": pc.waypoints.tolist()}
                        for pc in plan.pieces],
@@ -499,7 +517,8 @@ def load_plan_file(path: "str | Path", expected_env_id: Optional[str] = None,
     if expected_request_id is not None and req_id != expected_request_id:
         raise _reject(path, f"foreign plan: made for another trajectory request (request_id "
                             f"{str(req_id)[:16]}..., expected {expected_request_id[:16]}...)")
-    missing = [k for k in ("start_q", "directions", "pixels", "status", "q", "order", "pieces") if k not in data]
+    missing = [k for k in ("start_q", "directions", "pixels", "status", "q", "order", "valid_counts",
+                           "clearance_m", "pieces") if k not in data]
     if missing:
         raise _reject(path, f"inconsistent content: data lacks {missing}")
     pieces = []
@@ -521,7 +540,11 @@ def load_plan_file(path: "str | Path", expected_env_id: Optional[str] = None,
                 q=_array(path, data["q"], np.float64, "q", _N_JOINTS),
                 order=_array(path, data["order"], np.int64, "order"),
                 start_q=_array(path, data["start_q"], np.float64, "start_q"),
-                pieces=tuple(pieces))
+                pieces=tuple(pieces),
+                valid_counts=_array(path, data["valid_counts"], np.int64, "valid_counts"),
+                clearance_m=_array(path, [math.nan if v is None else v for v in data["clearance_m"]]
+                                   if isinstance(data["clearance_m"], list) else data["clearance_m"],
+                                   np.float64, "clearance_m"))
     problems = check_plan(plan)
     if problems:
         raise _reject(path, "inconsistent content: " + "; ".join(problems))

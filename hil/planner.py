@@ -67,18 +67,34 @@ def _worker_objects(scenario: Scenario):
     return _WORKER["kin"], _WORKER["scene"]
 
 
-def _ik_chunk(args) -> list[np.ndarray]:
+def _ik_chunk(args) -> list[tuple[np.ndarray, int]]:
+    """(candidates (K, 7) rad, number of valid configurations found) per direction; the
+    count is the complete search's (every valid grid configuration) or, seeded, the number
+    of distinct valid solutions the seeds reached."""
     scenario, directions = args
     kin, scene = _worker_objects(scenario)
     pc = scenario.planning
-    refs = list(kin.reference_seeds(4))  # IK solutions at the isocentre in four arm branches
-    out: list[np.ndarray] = []
+    out: list[tuple[np.ndarray, int]] = []
     prev: list[np.ndarray] = []
+    if pc.ik_search == "complete":
+        from hil.ik_search import SearchGrid, ViewSearch, diverse
+
+        search = ViewSearch(scenario, SearchGrid(pc.ik_roll_step_deg, pc.ik_q7_step_deg), scene.valid_many,
+                            scene.links_clear)
+        near = prev[0] if prev else home_rad(scenario)
+        for d in directions:
+            sol = search.solve(np.asarray(d))
+            arr = diverse(sol.q, near, pc.ik_candidates)
+            out.append((arr, sol.count))
+            if len(arr):
+                near = arr[0]
+        return out
+    refs = list(kin.reference_seeds(4))  # IK solutions at the isocentre in four arm branches
     for d in directions:
         seeds = prev[:2] + refs if prev else refs
         cands = kin.candidates(np.asarray(d), pc.ik_rolls, pc.ik_candidates, seeds, is_valid=scene.is_valid)
         arr = np.array(cands).reshape(-1, 7)
-        out.append(arr)
+        out.append((arr, len(arr)))
         if len(arr):
             prev = list(arr)
     return out
@@ -146,11 +162,15 @@ def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool 
     t = time.perf_counter()
     dirs = [w.direction for w in wps]
     chunks = _chunks(dirs, workers * 8)
-    cands = _map(_ik_chunk, [(scenario, c) for c in chunks], workers, "IK", progress)
+    found = _map(_ik_chunk, [(scenario, c) for c in chunks], workers, "IK", progress)
+    cands = [c for c, _ in found]
+    valid_counts = np.array([k for _, k in found], dtype=int)
     timings["ik_s"] = time.perf_counter() - t
     status = np.array(["planned" if len(c) else "unreachable_ik" for c in cands], dtype=object)
     reachable = [i for i in range(n) if len(cands[i])]
-    log(f"IK: {len(reachable)}/{n} way-points have valid configurations ({timings['ik_s']:.1f} s)")
+    what = (f"complete search, roll {pc.ik_roll_step_deg:g} deg x q7 {pc.ik_q7_step_deg:g} deg"
+            if pc.ik_search == "complete" else f"seeded, {pc.ik_rolls} rolls")
+    log(f"IK ({what}): {len(reachable)}/{n} way-points have valid configurations ({timings['ik_s']:.1f} s)")
 
     # 3.-4. order and candidates
     t = time.perf_counter()
@@ -178,12 +198,14 @@ def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool 
         segs = time_path_segments(p.waypoints, limits, scenario.speed_factor)
         timed.append(Piece(p.from_index, p.to_index, p.waypoints, tuple(s.duration_s for s in segs), p.method))
     q_all = np.full((n, 7), np.nan)
+    clearance = np.full(n, np.nan)
     for i in final_order:
         q_all[i] = q_sel[i]
+        clearance[i] = scene.clearance(q_sel[i])
     plan = Plan(env_id=env_id, request_id=req_id, created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 kind=scenario.trajectory.kind, directions=np.array(dirs), pixels=np.array([w.pixel for w in wps]),
                 status=tuple(str(s) for s in status), q=q_all, order=np.array(final_order, dtype=int),
-                start_q=start_q, pieces=tuple(timed))
+                start_q=start_q, pieces=tuple(timed), valid_counts=valid_counts, clearance_m=clearance)
     save_plan(plan, cache_dir)
     wall = time.perf_counter() - t0
     timings["total_s"] = wall

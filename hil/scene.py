@@ -467,6 +467,60 @@ class PlanningScene:
         ok[idx[bad]] = False
         return ok
 
+    def links_clear(self, links: Sequence[int], lab_from_link: np.ndarray) -> np.ndarray:
+        """Whether the capsules of ``links`` (all fixed in one link frame, e.g. (7, 8): link 7
+        and the holder, both on the flange's link), placed by that frame alone, are clear of
+        the obstacles they are checked against: lab_from_link (R, 4, 4) -> (R,) bool.
+
+        ``links[0]`` names the frame: for (7, 8) the poses are link 7's. A pose that fails
+        fails ``valid_many`` for every configuration that puts the link there (the complete
+        IK search drops such rolls and q7 values before solving). Same rules and exact numpy
+        distances as ``valid_many``; self-collision is not part of it."""
+        t = np.asarray(lab_from_link, dtype=float).reshape(-1, 4, 4)
+        key = tuple(links)
+        cache = self.__dict__.setdefault("_links_clear", {})
+        if key not in cache:
+            sel = np.isin(self._cap_link[self._obs_pairs[:, 0]], key)
+            pairs = self._obs_pairs[sel]
+            lo = np.array([o.lo for o in self.obstacles]).reshape(-1, 3)
+            hi = np.array([o.hi for o in self.obstacles]).reshape(-1, 3)
+            frame = key[0]
+            # the holder's capsule points are given in the flange frame: link 7 @ O_flange
+            to_frame = {frame: np.eye(4)}
+            if frame == 7:
+                to_frame[HOLDER_LINK] = self._o_flange
+            bad = [c for c in pairs[:, 0] if int(self._cap_link[c]) not in to_frame]
+            if bad:
+                raise ValueError(f"links {key}: capsules of link {int(self._cap_link[bad[0]])} are not fixed in "
+                                 f"link {frame}'s frame")
+            caps, cap_of_pair = np.unique(pairs[:, 0], return_inverse=True)
+            local = np.array([(to_frame[int(self._cap_link[c])] @ self._cap_pts[c])[:3, :2] for c in caps])
+            r = self._r_obs[pairs[:, 0]]
+            cache[key] = (local.reshape(-1, 3, 2), cap_of_pair.reshape(-1), lo[pairs[:, 1]], hi[pairs[:, 1]],
+                          r ** 2, lo[pairs[:, 1]] - r[:, None], hi[pairs[:, 1]] + r[:, None])
+        local, cap_of_pair, lo, hi, r2, lo_inf, hi_inf = cache[key]
+        ok = np.ones(len(t), dtype=bool)
+        if len(local) == 0:
+            return ok
+        pts = t[:, None, :3, :3] @ local[None] + t[:, None, :3, 3:]  # (R, C, 3, 2): p0, p1 per capsule
+        a, b = pts[..., 0][:, cap_of_pair], pts[..., 1][:, cap_of_pair]  # (R, P, 3)
+        # broad phase: the segment's bounding box against the box grown by the padded radius
+        near = ((np.minimum(a, b) < hi_inf) & (np.maximum(a, b) > lo_inf)).all(axis=2)  # (R, P)
+        ri, pi = np.nonzero(near)
+        if len(ri):
+            d2 = segment_box_dist2(a[ri, pi], b[ri, pi], lo[pi], hi[pi])
+            ok[ri[d2 <= r2[pi]]] = False
+        return ok
+        pts = np.einsum("rij,pjk->rpik", t[:, :3, :3], local) + t[:, None, :3, 3:]  # (R, P, 3, 2): p0, p1
+        a, b = pts[..., 0], pts[..., 1]
+        # broad phase: the segment's bounding box against the box grown by the padded radius
+        near = ((np.minimum(a, b) < hi_inf) & (np.maximum(a, b) > lo_inf)).all(axis=2)  # (R, P)
+        ri, pi = np.nonzero(near)
+        if len(ri):
+            d2 = segment_box_dist2(a[ri, pi], b[ri, pi], lo[pi], hi[pi])
+            ok[ri[d2 <= r2[pi]]] = False
+        return ok
+
     def segment_valid(self, q0, q1, step_rad: float) -> bool:
         """Whether the straight joint line from q0 to q1 (rad) is valid at configurations no
         more than ``step_rad`` apart in the max-norm (rad), both end points included.
