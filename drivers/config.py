@@ -262,14 +262,20 @@ class PlanningConfig:
     self_collision_padding_m: float = _f(0.02, "m",
         "padding of each capsule for self-collision in planning (the planner's own capsule model; the box "
         "checks Franka's published volumes instead, see box.self_collision_margin_m)", 0.0, 0.2)
-    ik_search: str = _f("seeded", "", "IK of each way-point: seeded (damped least squares from seeds at "
-                        "planning.ik_rolls rolls: fast, not exhaustive) or complete (closed-form IK on a grid of "
-                        "rolls and q7 at planning.ik_roll_step_deg / ik_q7_step_deg, every branch: unreachable "
-                        "means no valid grid configuration)", choices=("seeded", "complete"))
+    ik_search: str = _f("complete", "", "IK of each way-point: complete (closed-form IK with every branch on a "
+                        "grid of rolls about the beam and q7: candidates from the candidate grid, and a way-point "
+                        "without any is searched again on the finer completeness grid before it is called "
+                        "unreachable) or seeded (damped least squares from seeds at planning.ik_rolls rolls: not "
+                        "exhaustive)", choices=("complete", "seeded"))
+    ik_roll_step_deg: float = _f(10.0, "deg", "roll step of the completeness grid (ik_search = complete): "
+                                 "unreachable means no valid configuration on it", 0.5, 360.0)
+    ik_q7_step_deg: float = _f(3.0, "deg", "q7 step of the completeness grid (ik_search = complete)", 0.25, 360.0)
+    ik_candidate_roll_step_deg: float = _f(20.0, "deg", "roll step of the candidate grid (ik_search = complete): "
+                                           "its valid configurations are counted and the candidates chosen "
+                                           "from them", 0.5, 360.0)
+    ik_candidate_q7_step_deg: float = _f(10.0, "deg", "q7 step of the candidate grid (ik_search = complete)",
+                                         0.25, 360.0)
     ik_rolls: int = _f(12, "", "rolls about the beam axis tried per way-point (ik_search = seeded)", 1, 360)
-    ik_roll_step_deg: float = _f(10.0, "deg", "roll step of the complete search (ik_search = complete)",
-                                 0.5, 360.0)
-    ik_q7_step_deg: float = _f(3.0, "deg", "q7 step of the complete search (ik_search = complete)", 0.25, 360.0)
     ik_candidates: int = _f(6, "", "diverse valid IK solutions kept per way-point", 1, 64)
     check_step_rad: float = _f(0.01, "rad", "joint-space step at which straight segments are collision-checked",
                                1e-4, 0.2)

@@ -79,11 +79,15 @@ def _ik_chunk(args) -> list[tuple[np.ndarray, int]]:
     if pc.ik_search == "complete":
         from hil.ik_search import SearchGrid, ViewSearch, diverse
 
-        search = ViewSearch(scenario, SearchGrid(pc.ik_roll_step_deg, pc.ik_q7_step_deg), scene.valid_many,
-                            scene.links_clear)
+        grids = (SearchGrid(pc.ik_candidate_roll_step_deg, pc.ik_candidate_q7_step_deg),
+                 SearchGrid(pc.ik_roll_step_deg, pc.ik_q7_step_deg))
+        searches = [ViewSearch(scenario, g, scene.valid_many, scene.links_clear) for g in grids]
         near = prev[0] if prev else home_rad(scenario)
         for d in directions:
-            sol = search.solve(np.asarray(d))
+            for search in searches:  # the completeness grid only where the candidate grid has none
+                sol = search.solve(np.asarray(d))
+                if sol.count:
+                    break
             arr = diverse(sol.q, near, pc.ik_candidates)
             out.append((arr, sol.count))
             if len(arr):
@@ -168,7 +172,8 @@ def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool 
     timings["ik_s"] = time.perf_counter() - t
     status = np.array(["planned" if len(c) else "unreachable_ik" for c in cands], dtype=object)
     reachable = [i for i in range(n) if len(cands[i])]
-    what = (f"complete search, roll {pc.ik_roll_step_deg:g} deg x q7 {pc.ik_q7_step_deg:g} deg"
+    what = (f"complete: candidates on roll {pc.ik_candidate_roll_step_deg:g} x q7 {pc.ik_candidate_q7_step_deg:g} "
+            f"deg, none on roll {pc.ik_roll_step_deg:g} x q7 {pc.ik_q7_step_deg:g} deg"
             if pc.ik_search == "complete" else f"seeded, {pc.ik_rolls} rolls")
     log(f"IK ({what}): {len(reachable)}/{n} way-points have valid configurations ({timings['ik_s']:.1f} s)")
 
