@@ -87,6 +87,9 @@ def _parser() -> argparse.ArgumentParser:
     scenario_args(rb, gui=False)
     rb.add_argument("--out", type=Path, default=Path("reachability"), help="output directory")
     rb.add_argument("--plan-only", action="store_true", help="plan, do not execute")
+    rb.add_argument("--paddings", default=None, metavar="MM[,MM...]",
+                    help="instead of the table: the padding sweep, e.g. 0,5,10,20 (planner padding in mm against "
+                         "the box's own reflexes, the four gripper x trajectory cases, executed without faults)")
     scenario_args(sub.add_parser("demo", help="the timed multi-segment demo motion"))
     em = sub.add_parser("emulator", help="serve the emulated controller box over FCI (for driver.arm = 'franka')")
     scenario_args(em, gui=False)
@@ -328,6 +331,21 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
     from hil.reachability import sweep
 
     scenario = _load(args)
+    if args.paddings is not None:
+        from hil.reachability import padding_sweep, padding_table
+
+        try:
+            paddings = tuple(float(x) / 1000.0 for x in args.paddings.split(",") if x.strip())
+        except ValueError:
+            raise UsageError(f"--paddings {args.paddings!r}: expected millimetres separated by commas, "
+                             f"e.g. 0,5,10,20") from None
+        bad = [p for p in paddings if not 0.0 <= p <= 0.2]
+        if not paddings or bad:
+            raise UsageError(f"--paddings {args.paddings!r}: each padding must be in [0, 200] mm")
+        rows = padding_sweep(scenario, args.out, paddings)
+        print(padding_table(rows))
+        print(f"wrote {args.out}/padding.csv, padding.txt, padding.png")
+        return 0
     print(sweep(scenario, args.out, execute=not args.plan_only))
     return 0
 
