@@ -262,6 +262,12 @@ class PlanningConfig:
     self_collision_padding_m: float = _f(0.02, "m",
         "padding of each capsule for self-collision in planning (the planner's own capsule model; the box "
         "checks Franka's published volumes instead, see box.self_collision_margin_m)", 0.0, 0.2)
+    box_model_check: bool = _f(False, "", "also keep every planned configuration clear on the controller box's own "
+                               "self-collision model (Franka's published volumes and the holder), which the box checks "
+                               "and the planner's geometry does not match: avoids its reflexes at a cost in coverage")
+    box_model_distance_m: float = _f(0.015, "m", "added to every radius of the box's model when box_model_check is "
+                                     "on (the box's own 10 mm plus 5 mm for the command extrapolation it looks at)",
+                                     0.0, 0.2)
     ik_search: str = _f("complete", "", "IK of each way-point: complete (closed-form IK with every branch on a "
                         "grid of rolls about the beam and q7: candidates from the candidate grid, and a way-point "
                         "without any is searched again on the finer completeness grid before it is called "

@@ -82,16 +82,13 @@ def _ik_chunk(args) -> list[tuple[np.ndarray, int]]:
         grids = (SearchGrid(pc.ik_candidate_roll_step_deg, pc.ik_candidate_q7_step_deg),
                  SearchGrid(pc.ik_roll_step_deg, pc.ik_q7_step_deg))
         searches = [ViewSearch(scenario, g, scene.valid_many, scene.links_clear) for g in grids]
-        near = prev[0] if prev else home_rad(scenario)
+        home = home_rad(scenario)  # every way-point's choice starts nearest home: the same in any chunking
         for d in directions:
             for search in searches:  # the completeness grid only where the candidate grid has none
                 sol = search.solve(np.asarray(d))
                 if sol.count:
                     break
-            arr = diverse(sol.q, near, pc.ik_candidates)
-            out.append((arr, sol.count))
-            if len(arr):
-                near = arr[0]
+            out.append((diverse(sol.q, home, pc.ik_candidates), sol.count))
         return out
     refs = list(kin.reference_seeds(4))  # IK solutions at the isocentre in four arm branches
     for d in directions:

@@ -49,6 +49,8 @@ import fcl
 import numpy as np
 
 from drivers.lab_geometry import LabBox, static_boxes
+from hil.box_model import BoxModelCheck
+from hil.geometry import segment_box_dist2, segment_segment_dist2
 from drivers.robot_model import (JOINT_ORIGINS, LINK_CAPSULES, base_transform, capsule_frame, holder_capsules,
                                  limits_for, self_collision_pairs, transform)
 
@@ -117,65 +119,6 @@ def _fcl_tf(t: np.ndarray) -> fcl.Transform:
 
 
 # ---------------------------------------------------------------------------------------
-# exact numpy narrow phase (squared distances between segments and segments / boxes)
-
-def segment_segment_dist2(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
-    """Squared distance between segments [p0, p1] and [q0, q1], each (..., 3) m; returns (...)."""
-    d1 = p1 - p0
-    d2 = q1 - q0
-    r = p0 - q0
-    a = np.einsum("...i,...i->...", d1, d1)
-    e = np.einsum("...i,...i->...", d2, d2)
-    b = np.einsum("...i,...i->...", d1, d2)
-    c = np.einsum("...i,...i->...", d1, r)
-    f = np.einsum("...i,...i->...", d2, r)
-    a_safe = np.where(a > _EPS, a, 1.0)
-    e_safe = np.where(e > _EPS, e, 1.0)
-    denom = a * e - b * b
-    # closest point of the infinite lines (s on p, clamped); parallel or degenerate: s = 0
-    s = np.where(denom > _EPS * np.maximum(a * e, _EPS), (b * f - c * e) / np.where(denom > 0, denom, 1.0), 0.0)
-    s = np.clip(np.where(a > _EPS, s, 0.0), 0.0, 1.0)
-    t = np.where(e > _EPS, (b * s + f) / e_safe, 0.0)
-    # t out of [0, 1]: clamp it and recompute s for the clamped t
-    t_lo, t_hi = t < 0.0, t > 1.0
-    s = np.where(t_lo, np.clip(-c / a_safe, 0.0, 1.0), s)
-    s = np.where(t_hi, np.clip((b - c) / a_safe, 0.0, 1.0), s)
-    s = np.where(a > _EPS, s, 0.0)
-    t = np.clip(t, 0.0, 1.0)
-    diff = (p0 + s[..., None] * d1) - (q0 + t[..., None] * d2)
-    return np.einsum("...i,...i->...", diff, diff)
-
-
-def segment_box_dist2(p0: np.ndarray, p1: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Squared distance between segments [p0, p1] and axis-aligned boxes [lo, hi], each (M, 3) m.
-
-    The squared distance to a box along the segment is convex and piecewise quadratic in the
-    segment parameter, with breaks where a coordinate crosses a face plane; on every piece the
-    quadratic is minimised in closed form, so the result is exact (0 when they intersect).
-    """
-    d = p1 - p0  # (M, 3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_lo = (lo - p0) / d
-        t_hi = (hi - p0) / d
-    brk = np.concatenate([np.zeros((len(d), 1)), np.ones((len(d), 1)), t_lo, t_hi], axis=1)
-    brk = np.sort(np.clip(np.nan_to_num(brk, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0), axis=1)  # (M, 8)
-    a_t, b_t = brk[:, :-1], brk[:, 1:]  # the 7 pieces
-    mid = 0.5 * (a_t + b_t)
-    x = p0[:, None, :] + mid[..., None] * d[:, None, :]  # (M, 7, 3)
-    below = x < lo[:, None, :]
-    above = x > hi[:, None, :]
-    bound = np.where(below, lo[:, None, :], hi[:, None, :])
-    active = below | above
-    dd = np.where(active, d[:, None, :], 0.0)
-    qa = np.einsum("mkj,mkj->mk", dd, dd)
-    qb = np.einsum("mkj,mkj->mk", dd, np.where(active, p0[:, None, :] - bound, 0.0))
-    t_star = np.clip(np.where(qa > _EPS, -qb / np.where(qa > _EPS, qa, 1.0), a_t), a_t, b_t)
-    xs = p0[:, None, :] + t_star[..., None] * d[:, None, :]
-    gap = np.maximum(np.maximum(lo[:, None, :] - xs, xs - hi[:, None, :]), 0.0)
-    return np.einsum("mkj,mkj->mk", gap, gap).min(axis=1)
-
-
-# ---------------------------------------------------------------------------------------
 
 class PlanningScene:
     """Collision-checking scene of the arm (capsules) in the lab for one scenario.
@@ -202,6 +145,9 @@ class PlanningScene:
         self.scenario = scenario
         pl, lab = scenario.planning, scenario.lab
         self.link_padding_m = float(pl.link_padding_m)
+        #: the box's own self-collision model, also kept clear (planning.box_model_check), or None
+        self.box_model = (BoxModelCheck(lab, scenario.holder, scenario.sample, pl.box_model_distance_m)
+                          if pl.box_model_check else None)
         self.self_collision_padding_m = float(pl.self_collision_padding_m)
         self.robot_model = scenario.robot.model
         lim = limits_for(scenario.robot.model)
@@ -406,6 +352,8 @@ class PlanningScene:
             raise ValueError(f"a configuration is 7 joint positions (rad), got shape {q.shape}")
         if not ((q >= self.q_min) & (q <= self.q_max)).all() or self._static_hits:
             return False
+        if self.box_model is not None and not self.box_model.valid_many(q[None])[0]:
+            return False
         frames = self._frames1(q)
         pts = frames[self._cap_link] @ self._cap_pts  # (n, 4, 3): p0, p1, mid
         a, b = pts[:, :3, 0], pts[:, :3, 1]
@@ -465,6 +413,9 @@ class PlanningScene:
             d2 = segment_segment_dist2(a[ni, i], b[ni, i], a[ni, j], b[ni, j])
             bad[ni[d2 <= self._self_r2[pi]]] = True
         ok[idx[bad]] = False
+        if self.box_model is not None and ok.any():
+            keep = np.flatnonzero(ok)
+            ok[keep[~self.box_model.valid_many(qs[keep])]] = False
         return ok
 
     def links_clear(self, links: Sequence[int], lab_from_link: np.ndarray) -> np.ndarray:

@@ -17,7 +17,8 @@ from drivers.robot_model import (capsule_frame, forward_kinematics, holder_capsu
                                  self_collision_pairs)
 from hil.timing import time_segment
 from sim.box import DT, ControllerBox
-from sim.franka_sc import (BOX_SELF_COLLISION_PAIRS, FRANKA_SC_VOLUMES, box_capsules, box_self_collision_model,
+from drivers.franka_volumes import BOX_SELF_COLLISION_PAIRS, FRANKA_SC_VOLUMES
+from sim.franka_sc import (box_capsules, box_self_collision_model,
                            franka_sc_capsules)
 from sim.phantom import solids
 from sim.self_collision import HOLDER_LINK, SelfCollisionModel, planner_capsules, segment_distance, segment_distances
