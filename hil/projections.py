@@ -188,6 +188,12 @@ class CalibrationPool:
         self.log(f"  calibration workers failed ({type(exc).__name__}: {exc}); calibrating in the main process")
         pool, self._pool = self._pool, None
         if pool is not None:
+            # a worker killed while it held the call queue's lock leaves its siblings blocked on
+            # that lock for ever, and Python 3.11's broken-pool handling joins them without
+            # terminating them: the interpreter then hangs at exit. End them here.
+            for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                if proc.is_alive():
+                    proc.kill()
             pool.shutdown(wait=False, cancel_futures=True)
         self._in_line()
         pending, self._pending = self._pending, {}

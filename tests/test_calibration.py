@@ -383,7 +383,8 @@ def test_pool_survives_a_killed_worker(tmp_path):
         got = dict(pool.finished(wait=True))
         while pool.pending:
             got.update(pool.finished(wait=True))
-        for pid in list(pool._pool._processes):  # a worker dies (OOM killer, a crash)
+        workers = list(pool._pool._processes)
+        for pid in workers:  # a worker dies (OOM killer, a crash)
             os.kill(pid, signal.SIGKILL)
             break
         for k in range(1, 6):
@@ -394,3 +395,21 @@ def test_pool_survives_a_killed_worker(tmp_path):
     assert sorted(got) == list(range(6))
     assert all(r["ok"] for r in got.values()), [r["reason"] for r in got.values()]
     assert any("calibrating in the main process" in line for line in log)
+    # no sibling is left blocked on the dead worker's queue lock (Python 3.11 joins them without
+    # ending them, and the interpreter would hang at exit)
+    import time
+    deadline = time.monotonic() + 5.0
+    alive = workers
+    while alive and time.monotonic() < deadline:
+        alive = [w for w in alive if _alive(w)]
+        time.sleep(0.1)
+    assert not alive, f"calibration workers {alive} still alive after the pool closed"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            state = next(line for line in f if line.startswith("State:"))
+    except (OSError, StopIteration):
+        return False
+    return " Z" not in state
