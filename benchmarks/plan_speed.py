@@ -2,8 +2,10 @@
 
 Prints a table: wall time of a cold plan (empty cache, all worker processes), of a cached
 plan (load + verify), the reachable fraction, and the total robot motion time of the plan in
-HEALPix order and in the optimised order. Median of --runs cold runs. Last line:
-``cold_s=... cached_s=... reachable=... motion_s_healpix=... motion_s_optimised=...``.
+HEALPix order and in the optimised order. Median of --runs cold runs; then one cold plan of
+the curved gripper. Last line: ``cold_s=... cached_s=... reachable=... motion_s_healpix=...
+motion_s_optimised=... reachable_straight=... reachable_curved=... ik_roll_deg=...
+ik_redundancy_deg=...`` (the grid on which an unreachable way-point was searched).
 
     .venv/bin/python benchmarks/plan_speed.py [--runs 3] [--set KEY=VALUE ...]
 """
@@ -64,8 +66,20 @@ def main() -> int:
         print(f"| {order} | {c:.2f} | {ca:.3f} | {100 * r:.1f} % | {m:.1f} |")
     h, o = results["healpix"], results["optimised"]
     print(f"\noptimised order: {100 * (1 - o[3] / h[3]):.1f} % less motion time than HEALPix order")
+    reach = {}
+    for gripper in ("straight", "curved"):
+        with tempfile.TemporaryDirectory() as cache:
+            sc = dataclasses.replace(base, holder=dataclasses.replace(base.holder, gripper=gripper),
+                                     planning=dataclasses.replace(base.planning, cache_dir=cache))
+            p = plan_acquisition(sc, use_cache=False, progress=False, log=lambda s: None).plan
+            reach[gripper] = float(p.planned.mean())
+            print(f"  {gripper} gripper: {int(p.planned.sum())}/{len(p.status)} way-points planned", flush=True)
+    pc = base.planning
+    grid = (f"ik_roll_deg={pc.ik_roll_step_deg:g} ik_redundancy_deg={pc.ik_q7_step_deg:g}"
+            if pc.ik_search == "complete" else f"ik_roll_deg={360.0 / pc.ik_rolls:g} ik_redundancy_deg=seeded")
     print(f"cold_s={o[0]:.2f} cached_s={o[1]:.3f} reachable={o[2]:.3f} motion_s_healpix={h[3]:.1f} "
-          f"motion_s_optimised={o[3]:.1f}")
+          f"motion_s_optimised={o[3]:.1f} reachable_straight={reach['straight']:.3f} "
+          f"reachable_curved={reach['curved']:.3f} {grid}")
     return 0
 
 
