@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.robot_model import JOINT_ORIGINS, LINK_CAPSULES, forward_kinematics, holder_capsules
+from drivers.link_geometry import link_reach
+from drivers.robot_model import JOINT_ORIGINS, forward_kinematics, holder_capsules
 
 _MAX_QUERY_M = 0.25  # distances beyond this are only known to be at least this
 
@@ -43,8 +44,10 @@ class ContactModel:
         self.base = base
         self.k = float(stiffness_n_per_m)
         lengths = [float(np.linalg.norm(xyz)) for xyz, _ in JOINT_ORIGINS]
-        reach = {link: max(max(np.linalg.norm(p0), np.linalg.norm(p1)) + r for p0, p1, r in caps)
-                 for link, caps in LINK_CAPSULES.items()}
+        # how far a point of each link can be from its frame origin: the lab collides the
+        # arm links as their hull pieces (drivers.link_geometry), the holder as primitives
+        # inside its capsules
+        reach = {link: float(r) for link, r in enumerate(link_reach())}
         reach[8] = max(max(np.linalg.norm(p0), np.linalg.norm(p1)) + r
                        for p0, p1, r in holder_capsules(holder, sample))
         # W[i, l]: bound on lab-frame travel (m) of any point of link l per rad of joint i+1

@@ -14,7 +14,12 @@ without sharing any pybullet state.
 The arm is pybullet_data's ``franka_panda/panda.urdf`` with the hand and fingers removed,
 the official joint limits of ``limits_for(scenario.robot.model)`` applied (the file's own
 ``<limit>`` values are 0.0698 rad wider), and the holder appended to the flange as fixed
-links of primitive shapes built from ``holder_frames``.
+links of primitive shapes built from ``holder_frames``. The arm links collide as their
+exact convex pieces (``drivers.link_geometry``: the convex hulls of the meshes the URDF
+draws, links 1..4 in two pieces and link 5 in three). pybullet pads mesh shapes by a
+1 mm collision margin; the distance queries add it back, so distances, penetrations and
+contact points are those of the hulls themselves (to Bullet's GJK accuracy: within 1e-4 m
+for 99 % of link pairs, at worst about 3e-4 m).
 """
 
 from __future__ import annotations
@@ -33,8 +38,8 @@ from pybullet_utils.bullet_client import BulletClient
 
 from drivers.config import HolderConfig, SampleConfig, Scenario
 from drivers.lab_geometry import static_boxes
-from drivers.robot_model import (LINK_CAPSULES, JointLimits, capsule_frame, helix_points, holder_frames, limits_for,
-                                 rpy_matrix)
+from drivers.link_geometry import link_hulls, obj_text
+from drivers.robot_model import JointLimits, helix_points, holder_frames, limits_for, rpy_matrix
 
 #: The stock URDF the arm is generated from.
 PANDA_URDF = os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
@@ -295,8 +300,10 @@ def build_urdf(scenario: Scenario, path: str) -> None:
 
     pybullet_data's panda.urdf without hand, fingers and grasp target; joint1..7 limits
     set to the official ones of ``scenario.robot.model`` (position limits and soft limits,
-    rad; velocity rad/s and effort Nm as well); absolute mesh paths; the holder as fixed
-    links on panda_link8 (primitive shapes only, frames from ``holder_frames``).
+    rad; velocity rad/s and effort Nm as well); absolute mesh paths; the arm links'
+    collision geometry replaced by their exact convex pieces (``drivers.link_geometry``),
+    written as ``panda_link{k}_hull{i}.obj`` into the directory of ``path``; the holder as
+    fixed links on panda_link8 (primitive shapes only, frames from ``holder_frames``).
     """
     limits: JointLimits = limits_for(scenario.robot.model)
     tree = ET.parse(PANDA_URDF)
@@ -340,23 +347,32 @@ def build_urdf(scenario: Scenario, path: str) -> None:
             fn = os.path.normpath(os.path.join(urdf_dir, fn))
         mesh.set("filename", fn)
 
-    # the arm links collide as the capsule model that encloses their meshes (the same one
-    # the box and the planner use); pybullet would otherwise collide each mesh's convex
-    # hull, which bulges well beyond the L-shaped links
+    # the arm links collide as their exact convex pieces (drivers.link_geometry: the convex
+    # hulls of the meshes the URDF draws, some links in 2-3 pieces), written as OBJ files
+    # next to the URDF in the link frame; the stock collision meshes are simplified shapes that
+    # the visual meshes stand up to 6 cm outside of. pybullet collides a mesh as its convex
+    # hull, which for these files is the piece itself.
+    out_dir = os.path.dirname(os.path.abspath(path))
+    pieces: dict[int, list] = {}
+    for h in link_hulls():
+        pieces.setdefault(h.link, []).append(h)
     for link in robot.iter("link"):
         name = link.get("name", "")
         if not name.startswith("panda_link") or not name[len("panda_link"):].isdigit():
             continue
         k = int(name[len("panda_link"):])
-        if k not in LINK_CAPSULES:
+        if k not in pieces:
             continue
         for col in link.findall("collision"):
             link.remove(col)
-        for p0, p1, r in LINK_CAPSULES[k]:
+        for h in pieces[k]:
+            fn = os.path.join(out_dir, f"{name}_hull{h.piece}.obj")
+            with open(fn, "w", encoding="utf-8") as fh:
+                fh.write(obj_text(h))
             col = _sub(link, "collision")
-            _origin(col, capsule_frame(p0, p1))
+            _sub(col, "origin", xyz="0 0 0", rpy="0 0 0")
             geo = _sub(col, "geometry")
-            _sub(geo, "capsule", radius=_fmt(r), length=_fmt(float(np.linalg.norm(np.subtract(p1, p0)))))
+            _sub(geo, "mesh", filename=fn)
 
     for part in _holder_parts(scenario.holder, scenario.sample):
         _append_part(robot, part)
@@ -436,6 +452,13 @@ class Lab:
         for i in self.holder_link_indices:
             self._ours[i] = FLANGE
         self._frame_links = [self.link_index[k] for k in range(1, 9)]
+        # pybullet pads every mesh collision shape by the URDF importer's collision margin
+        # (1 mm), and changeDynamics cannot change a link's margin: the arm links' closest
+        # points come back that much short of the hulls'. Signed distance is exactly
+        # additive under such padding, so the queries add it back (the holder's primitive
+        # shapes carry their margin inside and need nothing).
+        self._pad: dict[int, float] = {
+            self.link_index[k]: float(c.getDynamicsInfo(self.arm_id, self.link_index[k])[11]) for k in range(8)}
         self.base_frame = self._base_frame()
 
         self._build_static()
@@ -593,13 +616,23 @@ class Lab:
         return _matrix_from_pose(s[4], s[5])
 
     def _closest(self, max_distance_m: float):
+        """(obstacle, our link, signed distance m, point on the arm, normal) of pybullet's
+        closest points within ``max_distance_m``, corrected for the arm's collision margin
+        (distance and point are those of the exact hulls)."""
         c = self.client
         for name, body in self.obstacles.items():
             for pt in c.getClosestPoints(bodyA=self.arm_id, bodyB=body, distance=max_distance_m):
                 k = self._ours.get(pt[3], 0)
                 if k == 0:  # the base stands on the table: ignored
                     continue
-                yield name, k, pt
+                pad = self._pad.get(pt[3], 0.0)
+                normal = np.array(pt[7], dtype=float)  # from the obstacle towards the arm
+                n = np.linalg.norm(normal)
+                if n > 0:
+                    normal /= n
+                # the padded surface's point lies ``pad`` from the hull's, towards the obstacle
+                point = np.array(pt[5], dtype=float) + pad * normal
+                yield name, k, float(pt[8]) + pad, point, normal
 
     def arm_obstacle_distances(self, q: Sequence[float], max_distance_m: float) -> np.ndarray:
         """Smallest signed distance of each link to any obstacle, capped.
@@ -615,9 +648,9 @@ class Lab:
         cap = float(max_distance_m)
         out = np.full(9, cap)
         out[0] = np.inf
-        for _, k, pt in self._closest(cap):
-            if pt[8] < out[k]:
-                out[k] = pt[8]
+        for _, k, d, _, _ in self._closest(cap):
+            if d < out[k]:
+                out[k] = d
         return out
 
     def arm_contacts(self, q: Sequence[float]) -> list[Contact]:
@@ -625,15 +658,9 @@ class Lab:
         holder) and the obstacles at ``q`` (rad; the arm is left there). The base is ignored."""
         self.set_joint_positions(q)
         out: list[Contact] = []
-        for name, k, pt in self._closest(0.0):
-            d = pt[8]
+        for name, k, d, point, normal in self._closest(0.0):
             if d >= 0.0:
                 continue
-            point = np.array(pt[5], dtype=float)
-            normal = np.array(pt[7], dtype=float)
-            n = np.linalg.norm(normal)
-            if n > 0:
-                normal /= n
             point.setflags(write=False)
             normal.setflags(write=False)
             out.append(Contact(link=k, point_on_arm_m=point, normal=normal, penetration_m=-float(d), obstacle=name))

@@ -249,7 +249,7 @@ def test_box_on_link7_gives_contact(fresh_lab):
     lab = fresh_lab
     q = home_rad(lab.scenario)
     f7 = lab.link_frames(q)[7]
-    centre = (f7 @ np.array([0.0, 0.0, 0.05, 1.0]))[:3]  # inside link 7's housing
+    centre = (f7 @ np.array([0.0, 0.0, 0.08, 1.0]))[:3]  # inside link 7 (its hull spans z 0.052..0.107)
     lab.add_box("probe", (0.02, 0.02, 0.02), centre)
     contacts = lab.arm_contacts(q)
     assert contacts
