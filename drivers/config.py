@@ -262,6 +262,10 @@ class PlanningConfig:
     self_collision_padding_m: float = _f(0.02, "m",
         "padding of each capsule for self-collision in planning (the planner's own capsule model; the box "
         "checks Franka's published volumes instead, see box.self_collision_margin_m)", 0.0, 0.2)
+    link_geometry: str = _f("capsules", "", "shape of the arm's links in planning: capsules (around the meshes, "
+                            "coarse) or hulls (the convex hulls of their meshes, exact; the capsules stay as the broad "
+                            "phase; not yet the default: the lab still collides as capsules and planning takes about "
+                            "twice as long)", choices=("capsules", "hulls"))
     box_model_check: bool = _f(False, "", "also keep every planned configuration clear on the controller box's own "
                                "self-collision model (Franka's published volumes and the holder), which the box checks "
                                "and the planner's geometry does not match: avoids its reflexes at a cost in coverage")

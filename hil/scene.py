@@ -230,6 +230,14 @@ class PlanningScene:
         self._fc_self = capsule_objects(self._r_self)
         self._fc_bare = capsule_objects(radius)
         self._fc_box = [self._box_object(o) for o in self.obstacles]
+        #: the exact narrow phase (planning.link_geometry = "hulls"), or None (capsules only)
+        self.hulls = None
+        if pl.link_geometry == "hulls":
+            from hil.hull_check import HullNarrowPhase
+
+            holder = [c for c in range(n) if caps[c].link == HOLDER_LINK]
+            self.hulls = HullNarrowPhase(self._fc_box, {c: self._fc_bare[c] for c in holder},
+                                         {c: self._cap_local[c] for c in holder})
         self._fc_beam = self._box_object(self.beam)
         self._creq = fcl.CollisionRequest()
         self._dreq = fcl.DistanceRequest(enable_signed_distance=True)
@@ -352,6 +360,8 @@ class PlanningScene:
             raise ValueError(f"a configuration is 7 joint positions (rad), got shape {q.shape}")
         if not ((q >= self.q_min) & (q <= self.q_max)).all() or self._static_hits:
             return False
+        if self.hulls is not None:
+            return bool(self.valid_many(q[None])[0])
         if self.box_model is not None and not self.box_model.valid_many(q[None])[0]:
             return False
         frames = self._frames1(q)
@@ -380,6 +390,37 @@ class PlanningScene:
                     return False
         return True
 
+    def _exact_obstacles(self, frames: np.ndarray, rows, caps, boxes, bad: np.ndarray) -> None:
+        """Exact hull checks of the (row, capsule, box) entries the capsules could not clear:
+        ``bad[row]`` where the link's hull comes closer to the box than its padding (the holder
+        is its capsules: a capsule hit is a hit)."""
+        seen = set()
+        for r, c, k in zip(rows.tolist(), caps.tolist(), boxes.tolist(), strict=True):
+            link = int(self._cap_link[c])
+            if bad[r] or (r, link, k) in seen:
+                continue
+            seen.add((r, link, k))
+            if link == HOLDER_LINK or not self.hulls.link_clear_of_box(frames[r, link], link, k,
+                                                                         self.obstacles[k].padding_m):
+                bad[r] = True
+
+    def _exact_self(self, frames: np.ndarray, rows, caps_i, caps_j, bad: np.ndarray) -> None:
+        """Exact checks of the self pairs the capsules could not clear: ``bad[row]`` where the
+        hulls (or a hull and a holder capsule) come closer than the self-collision padding."""
+        seen = set()
+        for r, i, j in zip(rows.tolist(), caps_i.tolist(), caps_j.tolist(), strict=True):
+            li, lj = int(self._cap_link[i]), int(self._cap_link[j])
+            key = (r, li, i if li == HOLDER_LINK else -1, lj, j if lj == HOLDER_LINK else -1)
+            if bad[r] or key in seen:
+                continue
+            seen.add(key)
+            fr = frames[r]
+            if 0 in (li, lj):  # link 0's frame slot holds the identity (its capsules are lab-frame)
+                fr = fr.copy()
+                fr[0] = self.base
+            if self.hulls.pair_distance(fr, li, i, lj, j) < self.self_collision_padding_m:
+                bad[r] = True
+
     def valid_many(self, qs) -> np.ndarray:
         """``is_valid`` for many configurations at once: (N, 7) rad -> (N,) bool.
 
@@ -403,7 +444,11 @@ class PlanningScene:
         if len(ni):
             c = hc[qi]
             d2 = segment_box_dist2(a[ni, c], b[ni, c], self._hot_lo[qi], self._hot_hi[qi])
-            bad[ni[d2 <= self._hot_r2[qi]]] = True
+            hit = d2 <= self._hot_r2[qi]
+            if self.hulls is None:
+                bad[ni[hit]] = True
+            else:  # the capsule cannot clear it: the link's hull decides
+                self._exact_obstacles(frames, ni[hit], c[hit], self._hot_k[qi[hit]], bad)
         d = self._self_diff @ pts[..., :3, 2]  # (N, P, 3)
         flag = np.einsum("npj,npj->np", d, d) < self._self_bound2
         flag[bad] = False
@@ -411,7 +456,11 @@ class PlanningScene:
         if len(ni):
             i, j = self._self_i[pi], self._self_j[pi]
             d2 = segment_segment_dist2(a[ni, i], b[ni, i], a[ni, j], b[ni, j])
-            bad[ni[d2 <= self._self_r2[pi]]] = True
+            hit = d2 <= self._self_r2[pi]
+            if self.hulls is None:
+                bad[ni[hit]] = True
+            else:
+                self._exact_self(frames, ni[hit], i[hit], j[hit], bad)
         ok[idx[bad]] = False
         if self.box_model is not None and ok.any():
             keep = np.flatnonzero(ok)
@@ -448,8 +497,9 @@ class PlanningScene:
             local = np.array([(to_frame[int(self._cap_link[c])] @ self._cap_pts[c])[:3, :2] for c in caps])
             r = self._r_obs[pairs[:, 0]]
             cache[key] = (local.reshape(-1, 3, 2), cap_of_pair.reshape(-1), lo[pairs[:, 1]], hi[pairs[:, 1]],
-                          r ** 2, lo[pairs[:, 1]] - r[:, None], hi[pairs[:, 1]] + r[:, None])
-        local, cap_of_pair, lo, hi, r2, lo_inf, hi_inf = cache[key]
+                          r ** 2, lo[pairs[:, 1]] - r[:, None], hi[pairs[:, 1]] + r[:, None],
+                          self._cap_link[pairs[:, 0]], pairs[:, 1], frame)
+        local, cap_of_pair, lo, hi, r2, lo_inf, hi_inf, pair_link, pair_box, frame = cache[key]
         ok = np.ones(len(t), dtype=bool)
         if len(local) == 0:
             return ok
@@ -460,16 +510,15 @@ class PlanningScene:
         ri, pi = np.nonzero(near)
         if len(ri):
             d2 = segment_box_dist2(a[ri, pi], b[ri, pi], lo[pi], hi[pi])
-            ok[ri[d2 <= r2[pi]]] = False
-        return ok
-        pts = np.einsum("rij,pjk->rpik", t[:, :3, :3], local) + t[:, None, :3, 3:]  # (R, P, 3, 2): p0, p1
-        a, b = pts[..., 0], pts[..., 1]
-        # broad phase: the segment's bounding box against the box grown by the padded radius
-        near = ((np.minimum(a, b) < hi_inf) & (np.maximum(a, b) > lo_inf)).all(axis=2)  # (R, P)
-        ri, pi = np.nonzero(near)
-        if len(ri):
-            d2 = segment_box_dist2(a[ri, pi], b[ri, pi], lo[pi], hi[pi])
-            ok[ri[d2 <= r2[pi]]] = False
+            hit = d2 <= r2[pi]
+            if self.hulls is None:
+                ok[ri[hit]] = False
+            else:  # the link's hull decides what its capsule cannot clear; the holder is its capsules
+                for r_, p_ in zip(ri[hit].tolist(), pi[hit].tolist(), strict=True):
+                    link, k = int(pair_link[p_]), int(pair_box[p_])
+                    if ok[r_] and (link == HOLDER_LINK or not self.hulls.link_clear_of_box(
+                            t[r_], link, k, self.obstacles[k].padding_m)):
+                        ok[r_] = False
         return ok
 
     def segment_valid(self, q0, q1, step_rad: float) -> bool:
@@ -512,8 +561,11 @@ class PlanningScene:
     # -- diagnostics -----------------------------------------------------------------------
     def first_collision(self, q) -> str | None:
         """A readable reason why q (rad) is invalid, or None when ``is_valid(q)``: the joint out
-        of limits, or the first link (capsule) against the object or link it touches."""
+        of limits, or the first link (capsule) against the object or link it touches (with link
+        hulls: the first capsule pair that the hulls do not clear either)."""
         q = self._check_q(q)
+        if self.hulls is not None and self.is_valid(q):
+            return None
         for i in range(7):
             if not self.q_min[i] <= q[i] <= self.q_max[i]:
                 return (f"J{i + 1} = {q[i]:.4f} rad outside the official {self.robot_model} limits "
@@ -539,7 +591,8 @@ class PlanningScene:
     def clearance(self, q) -> float:
         """Smallest signed distance (m) at q (rad) between the padded capsules and the obstacles
         they are checked against, and between the padded capsules of every self pair;
-        negative: penetration depth. Joint limits are not part of it.
+        negative: penetration depth. Joint limits are not part of it. With link hulls
+        (``planning.link_geometry``) it is still the capsules' value: a lower bound.
 
         Exact (numpy) wherever a capsule's axis is outside the other shape, where the signed
         distance is the axis distance minus the radii; fcl's signed distance (EPA) only where
@@ -598,6 +651,9 @@ class PlanningScene:
                                  "p0_m": r(c.p0_m), "p1_m": r(c.p1_m)},
                         "padding_m": r(self.link_padding_m),
                         "self_collision_padding_m": r(self.self_collision_padding_m)})
+        if self.hulls is not None:  # the exact narrow phase decides: its geometry is part of the scene
+            out.append({"name": "link_hulls", "kind": "arm", "shape": "convex_hulls",
+                        "fingerprint": self.hulls.fingerprint})
         return out
 
     def __repr__(self) -> str:

@@ -275,10 +275,11 @@ def test_capsules_at_many_configurations_equal_one_at_a_time(scenario):
         assert np.allclose(body.capsules_at(q)[0], ends, atol=1e-12)
 
 
-def test_signed_distances_match_pybullet_capsules(scenario):
-    """Our exact distance to links 1..7 equals pybullet's to the sim arm's capsule collision
-    shapes (the same LINK_CAPSULES), to 0.5 mm (pybullet works in single precision and with a
-    small collision margin)."""
+def test_signed_distances_are_conservative_against_the_lab_arm(scenario):
+    """The monitor's model of links 1..7 (LINK_CAPSULES, which enclose every mesh vertex) is
+    never farther from a point than pybullet's lab arm, which collides as the exact link hulls
+    (drivers.link_geometry): our distance is at most the lab's (0.5 mm: pybullet works in single
+    precision, its GJK stops early) and within 10 cm of it (a point deep in a capsule can lie outside the hull)."""
     body = RobotBody(scenario)
     with Lab(scenario, gui=False) as lab:
         c = lab.client
@@ -299,7 +300,7 @@ def test_signed_distances_match_pybullet_capsules(scenario):
                 ours = float((segment_distances(p[None], ends[sel, 0], ends[sel, 1]) - radii[sel]).min())
                 pts = c.getClosestPoints(lab.arm_id, probe, distance=1.0, linkIndexA=lab.link_index[k])
                 theirs = min(pt[8] for pt in pts) + 1e-4
-                assert ours == pytest.approx(theirs, abs=5e-4), (k, p, ours, theirs)
+                assert ours <= theirs + 5e-4 and theirs - ours < 0.1, (k, p, ours, theirs)
                 n += 1
         assert n > 60
 
