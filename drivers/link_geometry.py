@@ -100,6 +100,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from drivers.robot_model import rpy_matrix
+
 #: Number of arm links described here (link0 = the base .. link7).
 LINK_COUNT = 8
 
@@ -156,15 +158,6 @@ def _floats(text: str | None, default: tuple[float, ...]) -> tuple[float, ...]:
     return default if text is None else tuple(float(v) for v in text.split())
 
 
-def _rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """URDF rpy (fixed axes x, then y, then z) as a 3x3 rotation."""
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
 @dataclass(frozen=True)
 class LinkVisual:
     """What panda.urdf draws for one link: ``path`` (absolute), ``relpath`` (relative to the
@@ -194,7 +187,7 @@ def link_visuals(link: int) -> tuple[LinkVisual, ...]:
         org = vis.find("origin")
         t = np.eye(4)
         if org is not None:
-            t[:3, :3] = _rpy(*_floats(org.get("rpy"), (0.0, 0.0, 0.0)))
+            t[:3, :3] = rpy_matrix(*_floats(org.get("rpy"), (0.0, 0.0, 0.0)))
             t[:3, 3] = _floats(org.get("xyz"), (0.0, 0.0, 0.0))
         scale = _floats(mesh.get("scale"), (1.0, 1.0, 1.0))
         path = os.path.normpath(os.path.join(root_dir, rel))
