@@ -7,7 +7,6 @@ through the sim arm driver and its emulated box.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -29,6 +28,8 @@ from hil.journal import read_journal
 from hil.plan_store import plan_path
 from hil.planner import chain_segments, plan_acquisition
 from hil.scene import PlanningScene
+from tests.procs import alive as _alive
+from tests.procs import children as _children
 
 ROOT = Path(__file__).resolve().parent.parent
 LIM = limits_for("panda")
@@ -75,7 +76,7 @@ def test_planned_poses_are_exact_clear_of_the_beam_and_collision_free(planned):
         # every configuration along every executed path, at 0.01 rad: no contact, no link in the beam
         for piece in plan.pieces:
             w = piece.waypoints
-            for a, b in zip(w[:-1], w[1:]):
+            for a, b in zip(w[:-1], w[1:], strict=True):
                 n = max(2, int(np.ceil(np.abs(b - a).max() / 0.01)) + 1)
                 for s in np.linspace(0, 1, n):
                     q = a + s * (b - a)
@@ -143,7 +144,7 @@ def _fd_limits_ok(log) -> None:
     assert np.all(q >= LIM.q_min - 1e-12) and np.all(q <= LIM.q_max + 1e-12)
     # contiguous runs of Move cycles are motions; check each
     edges = np.flatnonzero(np.diff(np.concatenate([[0], move.astype(int), [0]])))
-    for s, e in zip(edges[::2], edges[1::2]):
+    for s, e in zip(edges[::2], edges[1::2], strict=True):
         seg = np.vstack([q[s - 1:s].repeat(3, axis=0) if s > 0 else q[s:s + 1].repeat(3, axis=0), q[s:e]])
         v = np.diff(seg, axis=0) / 1e-3
         a = np.diff(v, axis=0) / 1e-3
@@ -191,24 +192,6 @@ def test_run_with_reflex_recovers_via_homing_and_resumes_at_the_next_waypoint(tm
     assert sorted(failed) == sorted([order[3]] + [r["waypoint"] for r in others])
     assert len(others) <= 0.05 * len(order), f"{len(others)} box self-collision reflexes in {len(order)} way-points"
     assert summary.complete and summary.executed == len(order) - 1 - len(others) and summary.reflexes == 1 + len(others)
-
-
-def _status(pid: int) -> dict:
-    try:
-        text = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return {}
-    return dict(line.split(":\t", 1) for line in text.splitlines() if ":\t" in line)
-
-
-def _children(pid: int) -> list[int]:
-    return [int(d.name) for d in Path("/proc").iterdir()
-            if d.name.isdigit() and _status(int(d.name)).get("PPid", "").strip() == str(pid)]
-
-
-def _alive(pid: int) -> bool:
-    st = _status(pid).get("State", "")
-    return bool(st) and not st.startswith("Z")
 
 
 def test_killed_run_resumes_and_records_every_waypoint_once(tmp_path):

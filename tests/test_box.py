@@ -11,7 +11,7 @@ import pytest
 from drivers.base import CollisionBehavior, RobotMode
 from drivers.config import FaultConfig, Scenario, scenario_from_dict
 from drivers.errors import CommandRejected, MotionAborted, RecoveryFailed, UserStopped
-from drivers.robot_model import JointLimits, home_rad, limits_for
+from drivers.robot_model import JointLimits, limits_for
 from drivers.sim_arm import SimArmDriver
 from hil.timing import time_path, time_segment
 from sim.box import DT, ControllerBox
@@ -311,22 +311,27 @@ def test_set_collision_behavior_lower_threshold_triggers_reflex():
 # ---------------------------------------------------------------------------------------
 # determinism and chunking
 
+def _feed(box: ControllerBox, rows: np.ndarray, step_by_step: bool):
+    """One motion: the rows in one call, or one command per call (the block evaluation must
+    not tell the difference)."""
+    box.start_motion()
+    if not step_by_step:
+        return box.stream(rows)
+    out = None
+    for k in range(len(rows)):
+        out = box.stream(rows[k:k + 1], finished=k == len(rows) - 1)
+        if out.status not in ("running", "finished"):
+            break
+    return out
+
+
 def _scripted_run(seed: int, step_by_step: bool = False) -> tuple[str, list[str]]:
     s = scenario_from_dict({"seed": seed, "faults": [{"kind": "reflex", "reflex": "cartesian_reflex", "motion": 1,
                                                        "after_s": 0.3}]})
     box = ControllerBox(s)
     for target in (HOME + 0.3, HOME - 0.2, HOME + 0.1):
         for _ in range(2):
-            rows = segment(box.q, target, f=0.7)
-            box.start_motion()
-            if step_by_step:
-                out = None
-                for k in range(len(rows)):
-                    out = box.stream(rows[k:k + 1], finished=k == len(rows) - 1)
-                    if out.status not in ("running", "finished"):
-                        break
-            else:
-                out = box.stream(rows)
+            out = _feed(box, segment(box.q, target, f=0.7), step_by_step)
             if out.status == "finished":
                 box.idle(1.0)
                 break
@@ -424,15 +429,7 @@ def _block_run(step_by_step: bool):
     box = _fault_box(faults, record=True)
     target = HOME + np.array([0.6, 0.3, -0.5, 0.4, 0.6, 0.5, -0.6])
     for _ in range(3):
-        rows = segment(box.q, target, f=0.1)
-        box.start_motion()
-        if step_by_step:
-            for k in range(len(rows)):
-                out = box.stream(rows[k:k + 1], finished=k == len(rows) - 1)
-                if out.status not in ("running", "finished"):
-                    break
-        else:
-            out = box.stream(rows)
+        out = _feed(box, segment(box.q, target, f=0.1), step_by_step)
         if out.status == "finished":
             break
         box.automatic_error_recovery()

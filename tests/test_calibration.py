@@ -128,7 +128,7 @@ def test_arm_errors_are_seeded_and_compliance_depends_on_the_pose(kin_and_qs):
     def energy(qq):
         f = a._frames(qq + a.joint_offsets_rad, a.origins)
         hosts = list(range(1, 8)) + [8, 8]
-        z = [(f[h] @ np.append(cm, 1.0))[2] for h, cm in zip(hosts, a.coms_local_m)]
+        z = [(f[h] @ np.append(cm, 1.0))[2] for h, cm in zip(hosts, a.coms_local_m, strict=True)]
         return 9.81 * float(np.dot(a.masses_kg, z))
 
     num = np.array([(energy(q + h) - energy(q - h)) / 2e-6 for h in np.eye(7) * 1e-6])
@@ -286,7 +286,7 @@ def test_run_writes_tiffs_and_the_calibrated_geometry(run):
     pts_cyl = sample_volume_points(sc)
     pts_obj_mm = (np.c_[pts_cyl, np.ones(len(pts_cyl))] @ np.linalg.inv(cyl_from_sample).T)[:, :3] * 1e3
     errs = []
-    for r, m in zip(sorted(ok, key=lambda r: r["exposure"]), mats):
+    for r, m in zip(sorted(ok, key=lambda r: r["exposure"]), mats, strict=True):
         h = np.c_[pts_obj_mm, np.ones(len(pts_obj_mm))] @ m.T
         got = h[:, :2] / h[:, 2:]
         want = g.project_points(to_lab(np.asarray(r["sim_true_pose"]), pts_cyl))
@@ -354,7 +354,7 @@ def test_edge_on_views_fail_and_near_edge_on_ones_are_never_silently_wrong(calib
             true = (transform((0, 0, 0), (0.0, math.radians(-tilt), 0.0))
                     @ transform((0, 0, 0), (0.0, 0.0, math.radians(roll))) @ transform((0.0, 0.0, -CENTRE_Z)))
             rep = transform(tuple(rng.normal(0, 0.001, 3)), tuple(rng.normal(0, 0.002, 3))) @ true
-            img = SimDetector(SC, lambda: true, seed=k).expose(0.0, rep, 1.0).image
+            img = SimDetector(SC, lambda true=true: true, seed=k).expose(0.0, rep, 1.0).image
             res = calibrator.calibrate(img, rep)
             err = reprojection_error_px(p, res.pose, true, pts).max()
             outcomes.append((tilt, res.ok, err, res.reason))
@@ -398,6 +398,8 @@ def test_pool_survives_a_killed_worker(tmp_path):
     # no sibling is left blocked on the dead worker's queue lock (Python 3.11 joins them without
     # ending them, and the interpreter would hang at exit)
     import time
+
+    from tests.procs import alive as _alive
     deadline = time.monotonic() + 5.0
     alive = workers
     while alive and time.monotonic() < deadline:
@@ -405,11 +407,3 @@ def test_pool_survives_a_killed_worker(tmp_path):
         time.sleep(0.1)
     assert not alive, f"calibration workers {alive} still alive after the pool closed"
 
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            state = next(line for line in f if line.startswith("State:"))
-    except (OSError, StopIteration):
-        return False
-    return " Z" not in state

@@ -86,7 +86,7 @@ class Scene:
         self.body = RobotBody(scenario)
         cams = scenario.cameras
         self.k = Intrinsics.from_fov(size[0], size[1], cams.hfov_deg, cams.vfov_deg)
-        self.poses = [camera_pose_look_at(p, t) for p, t in zip(cams.positions_m, cams.look_at_m)]
+        self.poses = [camera_pose_look_at(p, t) for p, t in zip(cams.positions_m, cams.look_at_m, strict=True)]
         self.capsule_ids: list = []
         c = self.lab.client
         if capsule_arm:
@@ -185,7 +185,7 @@ def capsule_surface(ends: np.ndarray, radii: np.ndarray, spacing: float = 0.004)
     """Points on the surface of each capsule (cylinder and both hemispheres), about
     ``spacing`` apart, m."""
     out = []
-    for (a, b), r in zip(ends, radii):
+    for (a, b), r in zip(ends, radii, strict=True):
         axis = b - a
         length = float(np.linalg.norm(axis))
         t = capsule_frame(a, b) if length > 1e-9 else np.eye(4)
@@ -271,7 +271,7 @@ def test_capsules_at_many_configurations_equal_one_at_a_time(scenario):
     body = RobotBody(scenario)
     qs = random_poses(5, 1)
     many = body.capsules_at(qs)[0]
-    for q, ends in zip(qs, many):
+    for q, ends in zip(qs, many, strict=True):
         assert np.allclose(body.capsules_at(q)[0], ends, atol=1e-12)
 
 
@@ -392,7 +392,7 @@ def test_self_filter_removes_the_rendered_arm_with_sensor_noise(request, monitor
             d, _ = scene.body.distances(pts, q)
             assert np.count_nonzero(d < 0.005) > 300  # the cameras do see the arm
             worst = max(worst, float(d[d < 0.1].max(initial=-1)))
-            dec = monitor.update(frames, lambda t: q, q, None, 1.01)
+            dec = monitor.update(frames, lambda t, q=q: q, q, None, 1.01)
             assert not dec.stop, dec.reason
             assert dec.counts["flagged"] == 0
             if dec.n_points:
@@ -571,7 +571,7 @@ def test_each_frame_is_self_filtered_with_the_state_at_its_own_time(clean_scene,
     assert moved > 0.04
     dec = monitor.update([f0, f1], history, q_now, None, now)
     assert not dec.stop, dec.reason
-    pairs = [(t, q) for t, q in zip(history[:, 0], traj)]  # the other history forms
+    pairs = [(t, q) for t, q in zip(history[:, 0], traj, strict=True)]  # the other history forms
     assert not monitor.update([f0, f1], pairs, q_now, None, now).stop
     assert not monitor.update([f0, f1], (history[:, 0], traj), q_now, None, now).stop
     wrong = monitor.update([f0, f1], lambda t: q_now, q_now, None, now)
@@ -710,7 +710,7 @@ def test_look_ahead_covers_the_swept_motion(scenario, monitor):
     assert np.allclose(configs[0], q0)
     knots = np.vstack([q0, future])
     w = np.linspace(0, 1, 400)[:, None]
-    dense = np.vstack([a + w * (b - a) for a, b in zip(knots[:-1], knots[1:])])
+    dense = np.vstack([a + w * (b - a) for a, b in zip(knots[:-1], knots[1:], strict=True)])
     # the checked configurations lie on the path, in order; map each dense one to the last checked
     # configuration at or before it along the path
     path_pos = np.concatenate([i + w.ravel() for i in range(len(knots) - 1)])

@@ -9,28 +9,10 @@ import sys
 import time
 from pathlib import Path
 
+from tests.procs import alive as _alive
+from tests.procs import children as _children
+
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _status(pid: int) -> dict:
-    try:
-        text = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return {}
-    return dict(line.split(":\t", 1) for line in text.splitlines() if ":\t" in line)
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit() and _status(int(d.name)).get("PPid", "").strip() == str(pid):
-            out.append(int(d.name))
-    return out
-
-
-def _alive(pid: int) -> bool:
-    st = _status(pid).get("State", "")
-    return bool(st) and not st.startswith("Z")  # a zombie has exited (PID 1 may never reap it)
 
 
 def test_planning_workers_exit_within_2_s_of_a_killed_parent(tmp_path):
