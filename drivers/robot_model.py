@@ -225,6 +225,27 @@ def holder_capsules(holder: "HolderConfig", sample: "SampleConfig"):
     return tuple(caps)
 
 
+def holder_primitives(holder: "HolderConfig", sample: "SampleConfig") -> tuple[tuple[str, float, float, np.ndarray], ...]:
+    """The holder's solid parts as exact primitives in the flange frame, as the pybullet lab
+    builds them: (name, radius m, length m, 4x4 pose of the cylinder's centre, z along its
+    axis). The gripper rod (two rods for the curved one, meeting at the bend) and the POM
+    cylinder as a solid cylinder of its outer diameter: the plate and the sample sit in its
+    bore, below the rim (the config validation keeps them there), so it covers them."""
+    fr = holder_frames(holder, sample)
+    rg = holder.gripper_diameter_m / 2
+    along_x = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    out = []
+    if holder.gripper == "straight":
+        out.append(("gripper", rg, holder.gripper_length_m, transform((0.0, 0.0, holder.gripper_length_m / 2))))
+    else:
+        out.append(("gripper_leg1", rg, holder.curved_leg1_m, transform((0.0, 0.0, holder.curved_leg1_m / 2))))
+        leg2 = fr["bend"] @ transform((holder.curved_leg2_m / 2, 0.0, 0.0)) @ along_x
+        out.append(("gripper_leg2", rg, holder.curved_leg2_m, leg2))
+    h = holder.cylinder_height_m
+    out.append(("cylinder", holder.cylinder_outer_diameter_m / 2, h, fr["cylinder"] @ transform((0.0, 0.0, h / 2))))
+    return tuple(out)
+
+
 #: Link pairs the box never checks against each other: neighbours in the chain, and
 #: pairs that the joint limits keep apart (their capsules overlap at every configuration).
 SELF_COLLISION_EXCLUDED: frozenset[tuple[int, int]] = frozenset(

@@ -52,7 +52,7 @@ from drivers.lab_geometry import LabBox, static_boxes
 from hil.box_model import BoxModelCheck
 from hil.geometry import segment_box_dist2, segment_segment_dist2
 from drivers.robot_model import (JOINT_ORIGINS, LINK_CAPSULES, base_transform, capsule_frame, holder_capsules,
-                                 limits_for, self_collision_pairs, transform)
+                                 holder_primitives, limits_for, self_collision_pairs, transform)
 
 __all__ = ["PlanningScene", "Obstacle", "ArmCapsule", "VARIANTS", "HOLDER_LINK", "BEAM_LINKS"]
 
@@ -67,6 +67,12 @@ TABLE_LINKS = tuple(range(1, 9))
 ALL_LINKS = tuple(range(0, 9))
 
 _CHUNK = 256  # configurations per valid_many batch in segment_valid
+#: Link pairs two apart that the exact geometry checks as well (8 = holder): the capsules of
+#: links 5 and 7 overlap in a third of all configurations while the link hulls stay apart, so
+#: the capsule model had to leave the pair out. The other pairs two apart ((0, 2) .. (4, 6))
+#: stay out: their hulls stay at least 59 mm apart over the joint limits (tested on a grid of
+#: the two joints between them).
+HULL_EXTRA_PAIRS = ((5, 7), (6, 8))
 _EPS = 1e-12
 
 
@@ -118,6 +124,13 @@ def _fcl_tf(t: np.ndarray) -> fcl.Transform:
     return fcl.Transform(t[:3, :3], t[:3, 3])
 
 
+def _unique_triples(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The distinct (a, b, c) of three non-negative int arrays (b, c < 64), sorted."""
+    key = np.unique((np.asarray(a, dtype=np.int64) << 12) | (np.asarray(b, dtype=np.int64) << 6)
+                    | np.asarray(c, dtype=np.int64))
+    return key >> 12, (key >> 6) & 63, key & 63
+
+
 # ---------------------------------------------------------------------------------------
 
 class PlanningScene:
@@ -143,6 +156,8 @@ class PlanningScene:
             raise ValueError(f"planning scene variant {variant!r}: unknown, allowed: {', '.join(VARIANTS)}")
         self.variant = variant
         self.scenario = scenario
+        #: the extra obstacle boxes it was built with
+        self.extra_boxes: tuple[LabBox, ...] = tuple(extra_boxes)
         pl, lab = scenario.planning, scenario.lab
         self.link_padding_m = float(pl.link_padding_m)
         #: the box's own self-collision model, also kept clear (planning.box_model_check), or None
@@ -200,7 +215,10 @@ class PlanningScene:
         self._cap_local = np.array([capsule_frame(a, b) for a, b in zip(p0s, p1s, strict=True)])  # (n, 4, 4)
         radius = np.array([c.radius_m for c in caps])
         self._r_obs = radius + pad
-        self._r_self = radius + self.self_collision_padding_m
+        hulls = pl.link_geometry == "hulls"
+        # capsules: each inflated by the padding (2 x padding apart); with hulls the capsules are
+        # the broad phase of a padding between the parts: half of it on each
+        self._r_self = radius + (0.5 if hulls else 1.0) * self.self_collision_padding_m
         half_len = 0.5 * np.linalg.norm(p1s - p0s, axis=1)
 
         # kinematics: origins with the base folded into joint 1's origin. O_k Rz(q) is linear in
@@ -232,12 +250,12 @@ class PlanningScene:
         self._fc_box = [self._box_object(o) for o in self.obstacles]
         #: the exact narrow phase (planning.link_geometry = "hulls"), or None (capsules only)
         self.hulls = None
-        if pl.link_geometry == "hulls":
+        if hulls:
             from hil.hull_check import HullNarrowPhase
 
-            holder = [c for c in range(n) if caps[c].link == HOLDER_LINK]
-            self.hulls = HullNarrowPhase(self._fc_box, {c: self._fc_bare[c] for c in holder},
-                                         {c: self._cap_local[c] for c in holder})
+            self.hulls = HullNarrowPhase(np.array([o.lo for o in self.obstacles]).reshape(-1, 3),
+                                         np.array([o.hi for o in self.obstacles]).reshape(-1, 3),
+                                         holder_primitives(scenario.holder, scenario.sample))
         self._fc_beam = self._box_object(self.beam)
         self._creq = fcl.CollisionRequest()
         self._dreq = fcl.DistanceRequest(enable_signed_distance=True)
@@ -266,7 +284,9 @@ class PlanningScene:
         self._hot_r2 = self._r_obs[self._hot_c] ** 2
 
         # self pairs
-        link_pairs = set(self_collision_pairs())
+        link_pairs = set(self_collision_pairs()) | (set(HULL_EXTRA_PAIRS) if hulls else set())
+        #: the link pairs checked for self-collision (8 = holder)
+        self.self_pairs: tuple[tuple[int, int], ...] = tuple(sorted(link_pairs))
         sp = [(i, j) for i in range(n) for j in range(i + 1, n)
               if (min(caps[i].link, caps[j].link), max(caps[i].link, caps[j].link)) in link_pairs]
         spa = np.array(sp, dtype=int).reshape(-1, 2)
@@ -360,10 +380,15 @@ class PlanningScene:
             raise ValueError(f"a configuration is 7 joint positions (rad), got shape {q.shape}")
         if not ((q >= self.q_min) & (q <= self.q_max)).all() or self._static_hits:
             return False
-        if self.hulls is not None:
-            return bool(self.valid_many(q[None])[0])
         if self.box_model is not None and not self.box_model.valid_many(q[None])[0]:
             return False
+        # with hulls the capsules enclose them: what the capsules clear is clear, the rest is
+        # decided exactly (same rules as valid_many)
+        return self._capsules_clear(q) or (self.hulls is not None and bool(self.valid_many(q[None])[0]))
+
+    def _capsules_clear(self, q: np.ndarray) -> bool:
+        """Whether the padded capsules at q (rad, within limits) are clear of the obstacles and
+        of each other (every self pair of the scene)."""
         frames = self._frames1(q)
         pts = frames[self._cap_link] @ self._cap_pts  # (n, 4, 3): p0, p1, mid
         a, b = pts[:, :3, 0], pts[:, :3, 1]
@@ -391,35 +416,29 @@ class PlanningScene:
         return True
 
     def _exact_obstacles(self, frames: np.ndarray, rows, caps, boxes, bad: np.ndarray) -> None:
-        """Exact hull checks of the (row, capsule, box) entries the capsules could not clear:
-        ``bad[row]`` where the link's hull comes closer to the box than its padding (the holder
-        is its capsules: a capsule hit is a hit)."""
-        seen = set()
-        for r, c, k in zip(rows.tolist(), caps.tolist(), boxes.tolist(), strict=True):
-            link = int(self._cap_link[c])
-            if bad[r] or (r, link, k) in seen:
-                continue
-            seen.add((r, link, k))
-            if link == HOLDER_LINK or not self.hulls.link_clear_of_box(frames[r, link], link, k,
-                                                                         self.obstacles[k].padding_m):
-                bad[r] = True
+        """Exact checks of the (row, capsule, box) entries the capsules could not clear:
+        ``bad[row]`` where the link's hulls (the holder's primitives) come closer to the box
+        than its padding."""
+        r, lk, k = _unique_triples(rows, self._cap_link[caps], boxes)
+        pad = np.array([o.padding_m for o in self.obstacles])[k]
+        ok = self.hulls.clear_of_boxes(frames[r, lk], lk, k, pad)
+        bad[r[~ok]] = True
 
-    def _exact_self(self, frames: np.ndarray, rows, caps_i, caps_j, bad: np.ndarray) -> None:
-        """Exact checks of the self pairs the capsules could not clear: ``bad[row]`` where the
-        hulls (or a hull and a holder capsule) come closer than the self-collision padding."""
-        seen = set()
-        for r, i, j in zip(rows.tolist(), caps_i.tolist(), caps_j.tolist(), strict=True):
-            li, lj = int(self._cap_link[i]), int(self._cap_link[j])
-            key = (r, li, i if li == HOLDER_LINK else -1, lj, j if lj == HOLDER_LINK else -1)
-            if bad[r] or key in seen:
-                continue
-            seen.add(key)
-            fr = frames[r]
-            if 0 in (li, lj):  # link 0's frame slot holds the identity (its capsules are lab-frame)
-                fr = fr.copy()
-                fr[0] = self.base
-            if self.hulls.pair_distance(fr, li, i, lj, j) < self.self_collision_padding_m:
-                bad[r] = True
+    def _exact_self(self, frames: np.ndarray, qs: np.ndarray, rows, caps_i, caps_j, bad: np.ndarray) -> None:
+        """Exact checks of the self pairs the capsules could not clear: ``bad[row]`` where two
+        parts (link hulls, the holder's primitives) come closer than the self-collision padding
+        (``qs``: the rows' configurations, rad)."""
+        rows, li, lj = _unique_triples(rows, self._cap_link[caps_i], self._cap_link[caps_j])
+        pad = self.self_collision_padding_m
+        p57 = (li == 5) & (lj == 7)
+        r = rows[p57]
+        ok = self.hulls.links57_clear(qs[r, 5], qs[r, 6], frames[r, 5], frames[r, 7], pad)
+        bad[r[~ok]] = True
+        r, li, lj = rows[~p57], li[~p57], lj[~p57]
+        fi, fj = frames[r, li], frames[r, lj]
+        fi[li == 0] = self.base  # link 0's frame slot holds the identity (its capsules are lab-frame)
+        ok = self.hulls.pairs_clear(fi, li, fj, lj, pad)
+        bad[r[~ok]] = True
 
     def valid_many(self, qs) -> np.ndarray:
         """``is_valid`` for many configurations at once: (N, 7) rad -> (N,) bool.
@@ -460,7 +479,7 @@ class PlanningScene:
             if self.hulls is None:
                 bad[ni[hit]] = True
             else:
-                self._exact_self(frames, ni[hit], i[hit], j[hit], bad)
+                self._exact_self(frames, qs[idx], ni[hit], i[hit], j[hit], bad)
         ok[idx[bad]] = False
         if self.box_model is not None and ok.any():
             keep = np.flatnonzero(ok)
@@ -513,12 +532,11 @@ class PlanningScene:
             hit = d2 <= r2[pi]
             if self.hulls is None:
                 ok[ri[hit]] = False
-            else:  # the link's hull decides what its capsule cannot clear; the holder is its capsules
-                for r_, p_ in zip(ri[hit].tolist(), pi[hit].tolist(), strict=True):
-                    link, k = int(pair_link[p_]), int(pair_box[p_])
-                    if ok[r_] and (link == HOLDER_LINK or not self.hulls.link_clear_of_box(
-                            t[r_], link, k, self.obstacles[k].padding_m)):
-                        ok[r_] = False
+            else:  # the link's hulls (the holder's primitives) decide what its capsule cannot clear
+                r_, lk, k = _unique_triples(ri[hit], pair_link[pi[hit]], pair_box[pi[hit]])
+                fr = t[r_] @ np.where((lk == HOLDER_LINK)[:, None, None], self._o_flange, np.eye(4))
+                pad = np.array([o.padding_m for o in self.obstacles])[k]
+                ok[r_[~self.hulls.clear_of_boxes(fr, lk, k, pad)]] = False
         return ok
 
     def segment_valid(self, q0, q1, step_rad: float) -> bool:
@@ -636,7 +654,7 @@ class PlanningScene:
             "dimensions": {"joint_origins": [{"xyz_m": r(x), "rpy_rad": r(rp)} for x, rp in JOINT_ORIGINS]},
             "pose": {"frame": "lab", "matrix": r(self.base)},
             "q_min_rad": r(self.q_min), "q_max_rad": r(self.q_max),
-            "self_collision_pairs": [list(p) for p in self_collision_pairs()],
+            "self_collision_pairs": [list(p) for p in self.self_pairs],
             "self_collision_padding_m": r(self.self_collision_padding_m),
             "variant": self.variant,
         }]
@@ -653,7 +671,10 @@ class PlanningScene:
                         "self_collision_padding_m": r(self.self_collision_padding_m)})
         if self.hulls is not None:  # the exact narrow phase decides: its geometry is part of the scene
             out.append({"name": "link_hulls", "kind": "arm", "shape": "convex_hulls",
-                        "fingerprint": self.hulls.fingerprint})
+                        "fingerprint": self.hulls.fingerprint,
+                        "holder": [{"name": nm, "shape": "cylinder", "radius_m": r(rad), "length_m": r(ln),
+                                    "pose": {"frame": "flange", "matrix": r(pose)}}
+                                   for nm, rad, ln, pose in self.hulls.holder]})
         return out
 
     def __repr__(self) -> str:

@@ -2,7 +2,8 @@
 
 Joint positions in rad, order J1..J7; times in s.
 
-``plan_segment`` first tries the straight joint line (checked at ``planning.check_step_rad``).
+``plan_segment`` first tries the straight joint line (checked once, at the finer of
+``planning.check_step_rad`` and ``planning.verify_step_rad``).
 When it is blocked, OMPL's RRTConnect plans in the 7-D box of the official joint limits with
 ``scene.is_valid`` as the state validity, motions checked at ``check_step_rad``; the path is
 simplified (``simplifyMax``: shortcutting, vertex reduction, B-spline smoothing, without a
@@ -177,8 +178,8 @@ def plan_segment(scene, q0, q1, planning: PlanningConfig, seed: int, *,
     q1 = np.array(q1, dtype=float).reshape(7)
     if not (scene.is_valid(q0) and scene.is_valid(q1)):
         return None
-    if (scene.segment_valid(q0, q1, planning.check_step_rad)
-            and scene.segment_valid(q0, q1, planning.verify_step_rad)):
+    # the straight line is checked once, on the finer of the two grids (the verification's)
+    if scene.segment_valid(q0, q1, min(planning.check_step_rad, planning.verify_step_rad)):
         return SegmentPath(np.stack([q0, q1]), "straight", time.perf_counter() - t0)
     for attempt in range(_ATTEMPTS):
         with _LOCK:

@@ -3,11 +3,12 @@ links as the convex hulls of their meshes, the capsules only as the broad phase.
 
 from __future__ import annotations
 
+import fcl
 import numpy as np
 import pytest
 
 from drivers.config import load_scenario
-from drivers.link_geometry import placed_objects
+from drivers.link_geometry import ArmHulls, placed_objects
 from drivers.robot_model import forward_kinematics, limits_for
 from hil.ik_search import SearchGrid, ViewSearch
 from hil.scene import PlanningScene
@@ -17,7 +18,7 @@ LIM = limits_for("panda")
 
 @pytest.fixture(scope="module")
 def scenes():
-    cap = PlanningScene(load_scenario("configs/default.toml"))
+    cap = PlanningScene(load_scenario("configs/default.toml", ("planning.link_geometry='capsules'",)))
     hull = PlanningScene(load_scenario("configs/default.toml", ("planning.link_geometry='hulls'",)))
     return cap, hull
 
@@ -26,7 +27,16 @@ def test_hulls_accept_everything_the_capsules_accept_and_more(scenes):
     cap, hull = scenes
     qs = np.random.default_rng(1).uniform(LIM.q_min, LIM.q_max, (2000, 7))
     a, b = cap.valid_many(qs), hull.valid_many(qs)
-    assert not (a & ~b).any()  # the capsules enclose the hulls: never stricter
+    # the capsules enclose the hulls: never stricter, except on the pair the capsules cannot
+    # check (links 5 and 7: their capsules overlap where the hulls are apart), which the hulls
+    # do check: every configuration only the capsules accept has those hulls within the padding
+    arm = ArmHulls([5, 7])
+    req = fcl.DistanceRequest(enable_signed_distance=True)
+    for q in qs[a & ~b]:
+        arm.place(forward_kinematics(q, hull.base))
+        d = min(fcl.distance(x, y, req, fcl.DistanceResult()) for x in arm.objects_of(5) for y in arm.objects_of(7))
+        assert d < hull.self_collision_padding_m + 1e-4, d
+    assert (a & ~b).sum() < 0.01 * len(qs)
     assert b.sum() > a.sum() + 50  # and the hulls are tighter: the difference is real
     for q in qs[:200]:
         assert hull.is_valid(q) == hull.valid_many(q[None])[0]
@@ -35,8 +45,6 @@ def test_hulls_accept_everything_the_capsules_accept_and_more(scenes):
 def test_a_hull_valid_configuration_keeps_the_padding_from_every_obstacle(scenes):
     """Independently of the scene's code: the hull pieces placed by forward kinematics, their
     fcl distance to every obstacle box the link is checked against is at least the padding."""
-    import fcl
-
     _, hull = scenes
     qs = np.random.default_rng(2).uniform(LIM.q_min, LIM.q_max, (600, 7))
     ok = hull.valid_many(qs)

@@ -10,12 +10,15 @@ import fcl
 import numpy as np
 import pytest
 
-from drivers.config import Scenario, scenario_from_dict
+from drivers.config import scenario_from_dict
 from drivers.lab_geometry import LabBox
 from drivers.robot_model import base_transform, forward_kinematics, holder_capsules, home_rad, limits_for
 from hil.scene import PlanningScene, segment_box_dist2, segment_segment_dist2
 
-SC = Scenario()
+#: this file tests the capsule model (planning.link_geometry = "capsules", its padding before
+#: issue 12); the exact geometry (the default) is tested in test_hull_scene.py
+CAPSULES = {"link_geometry": "capsules", "self_collision_padding_m": 0.02}
+SC = scenario_from_dict({"planning": CAPSULES})
 HOME = home_rad(SC)
 LAB_BASE = base_transform(SC.lab.robot_base_xyz_m, np.radians(SC.lab.robot_base_yaw_deg))
 STATIC = {"table", "source_housing", "detector_housing", "floor", "wall_x_minus", "wall_x_plus", "wall_y_minus",
@@ -189,7 +192,7 @@ def test_joint_limits_are_the_official_ones(full):
             assert full.within_limits(q)  # the bounds themselves are allowed
     assert not full.is_valid(np.where(np.arange(7) == 2, np.nan, HOME))
     # FR3: J6 must be >= 0.4398 rad (the Panda allows -0.0175)
-    fr3 = PlanningScene(scenario_from_dict({"robot": {"model": "fr3"}}))
+    fr3 = PlanningScene(scenario_from_dict({"robot": {"model": "fr3"}, "planning": CAPSULES}))
     q = HOME.copy()
     q[5] = 0.3
     assert full.within_limits(q) and not fr3.within_limits(q) and not fr3.is_valid(q)
