@@ -257,15 +257,15 @@ class PlanningConfig:
     beam_size_m: tuple[float, ...] = _f((0.10, 0.10), "m",
         "cross-section (y, z) of the beam box from source to detector that no arm link may enter (default: the "
         "sample's bounding sphere, 49 mm, with 25 mm to spare on each side, so no link hides the sample)", 0.0, 1.0, length=2)
-    link_padding_m: float = _f(0.01, "m", "padding of the arm's capsules against lab obstacles and the beam",
-                               0.0, 0.2)
-    self_collision_padding_m: float = _f(0.02, "m",
-        "padding of each capsule for self-collision in planning (the planner's own capsule model; the box "
-        "checks Franka's published volumes instead, see box.self_collision_margin_m)", 0.0, 0.2)
-    link_geometry: str = _f("capsules", "", "shape of the arm's links in planning: capsules (around the meshes, "
-                            "coarse) or hulls (the convex hulls of their meshes, exact; the capsules stay as the broad "
-                            "phase; not yet the default: the lab still collides as capsules and planning takes about "
-                            "twice as long)", choices=("capsules", "hulls"))
+    link_padding_m: float = _f(0.01, "m", "safety distance of the arm from lab obstacles and the beam in planning: "
+                               "the smallest signed distance a link (hull) or the holder may keep from them", 0.0, 0.2)
+    self_collision_padding_m: float = _f(0.01, "m",
+        "self-collision safety distance in planning: with hulls the smallest distance between two parts of "
+        "the arm (links, holder); with capsules the padding of each capsule (so 2x apart). The box checks "
+        "Franka's published volumes instead, see box.self_collision_margin_m", 0.0, 0.2)
+    link_geometry: str = _f("hulls", "", "shape of the arm's links in planning: hulls (the convex hulls of their "
+                            "meshes and the holder's primitives, exact; capsules as the broad phase) or capsules "
+                            "(around the meshes, coarse, the model before issue 12)", choices=("capsules", "hulls"))
     box_model_check: bool = _f(False, "", "also keep every planned configuration clear on the controller box's own "
                                "self-collision model (Franka's published volumes and the holder), which the box checks "
                                "and the planner's geometry does not match: avoids its reflexes at a cost in coverage")
@@ -291,7 +291,10 @@ class PlanningConfig:
                                1e-4, 0.2)
     verify_step_rad: float = _f(0.005, "rad", "step of the exact re-verification of every final path",
                                 1e-4, 0.2)
-    rrt_time_s: float = _f(0.5, "s", "OMPL RRTConnect time budget per segment", 0.01, 60.0)
+    rrt_iterations: int = _f(1000, "", "OMPL RRTConnect budget per attempt, in iterations (machine-independent: "
+                             "the plan does not depend on the machine's speed)", 1, 10_000_000)
+    rrt_time_s: float = _f(5.0, "s", "wall-clock safety net of one RRTConnect attempt (normally the iteration "
+                           "budget ends it first)", 0.01, 600.0)
     workers: int = _f(2, "", "planning processes", 1, 64)
     cache_dir: str = _f(".hil_cache", "", "directory of cached plans (relative to the working directory)")
 

@@ -158,12 +158,14 @@ class Acquisition:
         self._next_exposure = 0
         self._faults_journaled: set[int] = set()
         self._motions = 0  # motions the box has started, across resumed sessions
+        self._last_path: Optional[np.ndarray] = None  # the path of the last motion started (rad)
 
     # -------------------------------------------------------------- motions
     def _move(self, journal: Journal, waypoint: int, path: np.ndarray) -> None:
         """Time ``path`` piece by piece and execute it, guarded by the monitor if there is one.
         Raises MotionAborted on a reflex and MonitorStopped when the monitor braked the arm."""
         traj = time_path(path, self.limits, self.scenario.speed_factor)
+        self._last_path = np.asarray(path, dtype=float)  # the way back, should a reflex stop it
         self._await_release(journal, waypoint)
         try:
             if self.guard is None:
@@ -224,7 +226,7 @@ class Acquisition:
         out monitor stops as the config says. Raises NoPath, MotionAborted or RunError."""
         for _ in range(MAX_STOPS_PER_TARGET + 1):
             if path is None:
-                path = self._live_path(self.arm.read_state().q, target)
+                path = self._live_path(self.arm.read_state().q, target, self.LIVE_TRIES)
                 if path is None:
                     raise NoPath(f"no collision-free path to {'homing' if waypoint < 0 else waypoint}")
             try:
@@ -310,12 +312,97 @@ class Acquisition:
                 raise RunError(f"the workspace did not clear within monitor.max_wait_s = {mc.max_wait_s} s{why}; "
                                f"run stopped (hil run --resume continues)")
 
-    def _live_path(self, q0: np.ndarray, q1: np.ndarray) -> Optional[np.ndarray]:
+    def _live_path(self, q0: np.ndarray, q1: np.ndarray, tries: int = 1, scene=None) -> Optional[np.ndarray]:
+        """A planned path q0 -> q1 (rad) in ``scene`` (default: the run's), or None. With
+        ``tries`` > 1, a failed query is repeated with a new seed and twice the RRTConnect
+        budget (iterations and wall-clock safety net) each time."""
         from hil.segments import plan_segment
 
-        self._live_seed += 1
-        sp = plan_segment(self.scene, q0, q1, self.scenario.planning, self._live_seed)
-        return None if sp is None else sp.waypoints
+        planning = self.scenario.planning
+        for k in range(tries):
+            self._live_seed += 1
+            sp = plan_segment(self.scene if scene is None else scene, q0, q1,
+                              dataclasses.replace(planning, rrt_time_s=planning.rrt_time_s * 2 ** k,
+                                                  rrt_iterations=planning.rrt_iterations * 2 ** k), self._live_seed)
+            if sp is not None:
+                return sp.waypoints
+        return None
+
+    #: Tries (each with twice the RRTConnect budget of the one before) for a path planned
+    #: during the run (to the next way-point after a stop, home after a reflex): skipping a
+    #: way-point or stopping the run is the last resort.
+    LIVE_TRIES = 3
+
+    def _home_path(self, q_now: np.ndarray, q_stop: np.ndarray) -> np.ndarray:
+        """The path home after a reflex's recovery, from ``q_now`` (rad).
+
+        Planned first against the box's own model as well (``planning.box_model_check``: the
+        model whose reflex just stopped the arm, so the way home does not trip it again), then
+        in the run's scene alone. The recovery moves the arm a little (at most a centiradian
+        per joint in the simulation; the real box's motion is undocumented), which can end
+        inside the planner's padding, where no plan may start. Then the arm first goes straight
+        to where the reflex stopped it (``q_stop``) or to the nearest pose of the stopped motion
+        from which a plan may start, if that line is clear of every physical object and of
+        itself on the exact geometry without padding, and plans home from there.
+        Raises NoPath when nothing works (the run stops: fail closed)."""
+        # the retreat's leg: clear of every physical object and of itself, no padding (the beam
+        # box is not a physical object: a link may cross it on the way out); in the pass against
+        # the box's model also clear of that model at the box's own safety distance
+        bare = self._scene_with(beam=False, link_padding_m=0.0, self_collision_padding_m=0.0, box_model_check=False)
+        bare_box = self._scene_with(beam=False, link_padding_m=0.0, self_collision_padding_m=0.0,
+                                    box_model_check=True,
+                                    box_model_distance_m=self.scenario.box.self_collision_margin_m)
+        step = self.scenario.planning.verify_step_rad
+        back = self._way_back(q_stop)
+        for scene, leg in ((self._scene_with(box_model_check=True), bare_box), (self.scene, bare)):
+            if scene.is_valid(q_now):
+                path = self._live_path(q_now, self.home, self.LIVE_TRIES, scene)
+                if path is not None:
+                    return path
+            # else straight to the stop pose or, nearest first, a pose of the stopped motion
+            # (the first one valid in this scene with a clear leg: the effort stays bounded)
+            for q in back:
+                if scene.is_valid(q) and leg.segment_valid(q_now, q, step):
+                    path = self._live_path(q, self.home, self.LIVE_TRIES, scene)
+                    if path is not None:
+                        return np.vstack([q_now, path])
+                    break
+        raise NoPath("no collision-free path to homing")
+
+    #: Largest distance (rad, joint space) of the stop pose from the stopped motion for the
+    #: retreat to join it: the box brakes each joint on its own, so the arm may leave the line.
+    WAY_BACK_RAD = 0.05
+
+    def _way_back(self, q_stop: np.ndarray) -> list:
+        """``q_stop`` (rad), then the way-points of the motion the reflex stopped, backwards
+        from the segment the arm was on to where the motion started (the arm came that way:
+        every piece of it was verified): the poses a retreat may pass, in order. Only
+        ``q_stop`` when the arm is farther than ``WAY_BACK_RAD`` from that motion."""
+        path = self._last_path
+        out = [np.asarray(q_stop, dtype=float)]
+        if path is None or len(path) < 2:
+            return out
+        # the segment the arm was on: the one nearest to q_stop
+        a, b = path[:-1], path[1:]
+        d = b - a
+        t = np.clip(((q_stop - a) * d).sum(1) / np.maximum((d * d).sum(1), 1e-18), 0.0, 1.0)
+        k = int(np.argmin(np.linalg.norm(a + t[:, None] * d - q_stop, axis=1)))
+        if np.linalg.norm(a[k] + t[k] * d[k] - q_stop) > self.WAY_BACK_RAD:  # not on that motion
+            return out
+        return out + [path[i] for i in range(k, -1, -1)]
+
+    def _scene_with(self, beam: bool = True, **planning):
+        """The run's planning scene with these ``planning`` settings, and without the beam box
+        for ``beam=False`` (built once each)."""
+        from hil.scene import PlanningScene
+
+        cache = self.__dict__.setdefault("_scenes", {})
+        key = (beam, *sorted(planning.items()))
+        if key not in cache:
+            pl = dataclasses.replace(self.scenario.planning, **planning)
+            cache[key] = PlanningScene(dataclasses.replace(self.scenario, planning=pl), self.scene.variant,
+                                       self.scene.extra_boxes, beam=beam)
+        return cache[key]
 
     def _expose(self, journal: Journal, waypoint: int, homing: bool) -> None:
         exposure_s = self.scenario.run.exposure_s
@@ -363,6 +450,7 @@ class Acquisition:
         for use) and record ``waypoint`` as failed."""
         for _attempt in range(3):
             self._await_release(journal, waypoint)
+            q_stop = self.arm.read_state().q  # where the reflex stopped the arm, before the recovery moves it
             try:
                 self.arm.automatic_error_recovery()
             except RecoveryFailed:
@@ -378,7 +466,7 @@ class Acquisition:
             journal.write("recovery", q_after=st.q, time_s=st.time_s, motions=self._motions)
             try:
                 if not np.allclose(st.q, self.home, atol=1e-5):
-                    self._move_to(journal, -1, self.home)
+                    self._move_to(journal, -1, self.home, path=self._home_path(st.q, q_stop))
             except NoPath:
                 raise ArmError(f"no collision-free path from the recovered pose {np.round(st.q, 4).tolist()} "
                                f"to homing; stopping the run") from None

@@ -87,6 +87,9 @@ def _parser() -> argparse.ArgumentParser:
     scenario_args(rb, gui=False)
     rb.add_argument("--out", type=Path, default=Path("reachability"), help="output directory")
     rb.add_argument("--plan-only", action="store_true", help="plan, do not execute")
+    rb.add_argument("--why", action="store_true",
+                    help="instead of the table: plan the configured scenario and report what blocks each "
+                         "unreachable way-point (unreachable.csv, unreachable.txt)")
     rb.add_argument("--paddings", default=None, metavar="MM[,MM...]",
                     help="instead of the table: the padding sweep, e.g. 0,5,10,20 (planner padding in mm against "
                          "the box's own reflexes, the four gripper x trajectory cases, executed without faults)")
@@ -331,6 +334,17 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
     from hil.reachability import sweep
 
     scenario = _load(args)
+    if args.why:
+        from hil.planner import plan_acquisition
+        from hil.reachability import unreachable_report, unreachable_summary
+
+        plan = plan_acquisition(scenario, log=lambda s: print("  " + s)).plan
+        rows = unreachable_report(scenario, plan, args.out)
+        text = unreachable_summary(rows)
+        (args.out / "unreachable.txt").write_text(text + "\n")
+        print(text)
+        print(f"wrote {args.out}/unreachable.csv, unreachable.txt")
+        return 0
     if args.paddings is not None:
         from hil.reachability import padding_sweep, padding_table
 

@@ -9,6 +9,7 @@ those obstacles, as the real one would."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import shutil
 from pathlib import Path
 
@@ -96,26 +97,33 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
 SWEEP_CASES = (("straight", "circular"), ("curved", "circular"), ("straight", "spherical"), ("curved", "spherical"))
 
 
-def padding_scenario(base: Scenario, gripper: str, trajectory: str, padding_m: float) -> Scenario:
+def padding_scenario(base: Scenario, gripper: str, trajectory: str, padding_m: float,
+                     box_model: bool = False) -> Scenario:
     """A case of the padding sweep: no injected faults, no images, the planner's padding (the
     paper's "increased link sizes": against lab objects and the beam, and for self-collision)
-    set to ``padding_m``."""
+    set to ``padding_m``; with ``box_model`` the planner also keeps the box's own model
+    clear (``planning.box_model_check``, at ``planning.box_model_distance_m``)."""
     sc = case_scenario(base, gripper, trajectory, "full")
     return dataclasses.replace(
-        sc, name=f"{sc.name}-pad{round(padding_m * 1000):g}mm",
-        planning=dataclasses.replace(sc.planning, link_padding_m=padding_m, self_collision_padding_m=padding_m),
+        sc, name=f"{sc.name}-pad{round(padding_m * 1000):g}mm" + ("-boxmodel" if box_model else ""),
+        planning=dataclasses.replace(sc.planning, link_padding_m=padding_m, self_collision_padding_m=padding_m,
+                                     box_model_check=box_model),
         detector=dataclasses.replace(sc.detector, backend="none"))
 
 
 def padding_sweep(base: Scenario, out_dir: Path, paddings_m: "tuple[float, ...]", progress: bool = True,
-                  cases: "tuple[tuple[str, str], ...]" = SWEEP_CASES) -> list[dict]:
+                  cases: "tuple[tuple[str, str], ...]" = SWEEP_CASES, box_model: bool = True) -> list[dict]:
     """Plan and execute every case at every planner padding (m), without injected faults, so
     every reflex is the box's own (its self-collision check on Franka's published volumes, its
-    limit and contact checks). Writes ``padding.csv``, ``padding.txt`` and ``padding.png``
-    into ``out_dir``; returns the rows (dicts: gripper, trajectory, padding_mm, potential,
-    planned, executed, box_reflexes, reflex_losses)."""
+    limit and contact checks). With ``box_model``, every case once more at the scenario's own
+    padding with the box's model kept clear in planning as well (what avoiding its reflexes
+    costs). Writes ``padding.csv``, ``padding.txt`` and ``padding.png`` into ``out_dir``;
+    returns the rows (dicts: gripper, trajectory, padding_mm, box_model, potential, planned,
+    executed, box_reflexes, reflex_losses, self_collision_reflexes, stopped: why the run
+    stopped early, or "")."""
     import csv
 
+    from drivers.errors import ArmError
     from drivers.factory import make_arm
     from hil.acquisition import Acquisition
     from hil.journal import read_journal
@@ -123,28 +131,37 @@ def padding_sweep(base: Scenario, out_dir: Path, paddings_m: "tuple[float, ...]"
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
-    total = len(cases) * len(paddings_m)
-    for k, (pad, (gripper, trajectory)) in enumerate((p, c) for p in paddings_m for c in cases):
-        sc = padding_scenario(base, gripper, trajectory, pad)
-        print(f"[{k + 1}/{total}] padding {pad * 1000:g} mm: {gripper} gripper, {trajectory}", flush=True)
+    runs = [(p, c, False) for p in paddings_m for c in cases]
+    if box_model:
+        runs += [(base.planning.link_padding_m, c, True) for c in cases]
+    for k, (pad, (gripper, trajectory), with_box) in enumerate(runs):
+        sc = padding_scenario(base, gripper, trajectory, pad, with_box)
+        print(f"[{k + 1}/{len(runs)}] padding {pad * 1000:g} mm{' + box model' if with_box else ''}: "
+              f"{gripper} gripper, {trajectory}", flush=True)
         plan = plan_acquisition(sc, progress=progress, log=lambda s: print("  " + s)).plan
-        run_dir = out_dir / "padding" / f"{gripper}-{trajectory}-{pad * 1000:g}mm"
+        run_dir = out_dir / "padding" / f"{gripper}-{trajectory}-{pad * 1000:g}mm{'-boxmodel' if with_box else ''}"
         if run_dir.exists():
             shutil.rmtree(run_dir)
         run_dir.mkdir(parents=True)
+        stopped = ""
         with make_arm(sc) as arm:
-            Acquisition(sc, plan, arm, run_dir, log=lambda s: print("  " + s), progress=progress).run()
+            try:
+                Acquisition(sc, plan, arm, run_dir, log=lambda s: print("  " + s), progress=progress).run()
+            except ArmError as e:  # the run stopped (fail closed): what it did is journaled, the sweep goes on
+                stopped = str(e)
+                print(f"  run stopped: {stopped}", flush=True)
         records = read_journal(run_dir / "journal.jsonl")
         outcomes = waypoint_outcomes(plan, records)
         reflexes = [r for r in records if r["type"] == "reflex"]
         planned = int(np.sum(plan.status == "planned"))
-        rows.append(dict(gripper=gripper, trajectory=trajectory, padding_mm=round(pad * 1000, 3),
+        rows.append(dict(gripper=gripper, trajectory=trajectory, padding_mm=round(pad * 1000, 3), box_model=with_box,
                          potential=len(plan.status), planned=planned,
                          executed=int(np.sum(outcomes == "executed")), box_reflexes=len(reflexes),
                          reflex_losses=int(sum(1 for r in records if r["type"] == "failed"
                                                and r.get("reason") == "reflex")),
                          self_collision_reflexes=sum(1 for r in reflexes
-                                                     if "self_collision_avoidance_violation" in r["errors"])))
+                                                     if "self_collision_avoidance_violation" in r["errors"]),
+                         stopped=stopped))
     with open(out_dir / "padding.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
@@ -156,14 +173,17 @@ def padding_sweep(base: Scenario, out_dir: Path, paddings_m: "tuple[float, ...]"
 
 def padding_table(rows: list[dict]) -> str:
     """The sweep as a markdown table: reachability and the way-points the box's reflexes cost."""
-    lines = ["| gripper | trajectory | padding (mm) | planned / potential | executed / planned | "
-             "box reflexes (self-collision) | way-points lost to reflexes |", "|---|---|---|---|---|---|---|"]
+    lines = ["| gripper | trajectory | padding (mm) | planner also avoids the box's model | planned / potential | "
+             "executed / planned | box reflexes (self-collision) | way-points lost to reflexes |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['gripper']} | {r['trajectory']} | {r['padding_mm']:g} | {r['planned']} / "
+        lines.append(f"| {r['gripper']} | {r['trajectory']} | {r['padding_mm']:g} | "
+                     f"{'yes' if r.get('box_model') else 'no'} | {r['planned']} / "
                      f"{r['potential']} ({100.0 * r['planned'] / max(r['potential'], 1):.1f} %) | {r['executed']} / "
                      f"{r['planned']} ({100.0 * r['executed'] / max(r['planned'], 1):.1f} %) | {r['box_reflexes']} "
                      f"({r['self_collision_reflexes']}) | {r['reflex_losses']} "
-                     f"({100.0 * r['reflex_losses'] / max(r['planned'], 1):.1f} %) |")
+                     f"({100.0 * r['reflex_losses'] / max(r['planned'], 1):.1f} %)"
+                     + (" (run stopped: the rest not executed)" if r.get("stopped") else "") + " |")
     return "\n".join(lines)
 
 
@@ -178,8 +198,8 @@ def _padding_plot(rows: list[dict], path: Path) -> None:
     FigureCanvasAgg(fig)
     ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     for gripper, trajectory in dict.fromkeys((r["gripper"], r["trajectory"]) for r in rows):
-        sel = sorted((r for r in rows if (r["gripper"], r["trajectory"]) == (gripper, trajectory)),
-                     key=lambda r: r["padding_mm"])
+        sel = sorted((r for r in rows if (r["gripper"], r["trajectory"]) == (gripper, trajectory)
+                      and not r.get("box_model")), key=lambda r: r["padding_mm"])
         pad = [r["padding_mm"] for r in sel]
         label = f"{gripper}, {trajectory}"
         ax1.plot(pad, [100.0 * r["planned"] / max(r["potential"], 1) for r in sel], "o-", label=label)
@@ -193,3 +213,85 @@ def _padding_plot(rows: list[dict], path: Path) -> None:
     fig.tight_layout()
     with atomic_open(path, "wb") as f:
         fig.savefig(f, format="png")
+
+
+# ---------------------------------------------------------------------------------------
+# why way-points are unreachable
+
+def unreachable_report(scenario: Scenario, plan, out_dir: Path, sample: int = 400, seed: int = 0) -> list[dict]:
+    """For every way-point the plan marks unreachable: what blocks its configurations.
+
+    The complete search's configurations of the way-point (the completeness grid,
+    ``planning.ik_roll_step_deg`` x ``planning.ik_q7_step_deg``, every branch, within the
+    official limits; up to ``sample`` of them, drawn with ``seed``) are checked pair by pair
+    on the exact geometry (``PlanningScene.blockers``), once at the scenario's paddings and
+    once at zero padding. Per way-point: its latitude about the holder axis (deg), how many
+    configurations the grid has within the limits, how many are valid at zero padding (so the
+    padding alone blocks them), and the blockers that stop the most configurations, ranked by
+    how many configurations they block. Writes ``unreachable.csv`` into ``out_dir``; returns
+    the rows."""
+    import csv
+    from collections import Counter
+
+    from hil.analytic_ik import ik_flange_pairs, within_limits
+    from hil.ik_search import SearchGrid, ViewSearch
+    from hil.scene import PlanningScene
+
+    pl = scenario.planning
+    scene = PlanningScene(scenario)
+    bare = PlanningScene(dataclasses.replace(scenario, planning=dataclasses.replace(
+        pl, link_padding_m=0.0, self_collision_padding_m=0.0)))
+    search = ViewSearch(scenario, SearchGrid(pl.ik_roll_step_deg, pl.ik_q7_step_deg), scene.valid_many)
+    rng = np.random.default_rng(seed)
+    rows = []
+    todo = [i for i, st in enumerate(plan.status) if st != "planned"]
+    for n, i in enumerate(todo):
+        if n % 20 == 0:
+            print(f"  why unreachable: {n + 1}/{len(todo)}", flush=True)
+        d = np.asarray(plan.directions[i], dtype=float)
+        targets = search.flange_targets(d)
+        q7 = search.grid.q7_rad()
+        r_cell, m_cell = np.meshgrid(np.arange(len(targets)), np.arange(len(q7)), indexing="ij")
+        q, ok = ik_flange_pairs(targets[r_cell.ravel()], q7[m_cell.ravel()])
+        cand = q[ok]
+        cand = cand[within_limits(cand)]
+        row = dict(index=i, status=plan.status[i], latitude_deg=round(math.degrees(math.asin(
+            max(-1.0, min(1.0, d[2])))), 2), configurations=len(cand), checked=0, valid=0, valid_at_zero_padding=0,
+            blockers="")
+        if len(cand):
+            pick = cand[rng.choice(len(cand), size=min(sample, len(cand)), replace=False)]
+            row["checked"] = len(pick)
+            row["valid"] = int(scene.valid_many(pick).sum())
+            row["valid_at_zero_padding"] = int(bare.valid_many(pick).sum())
+            tally = Counter(b for bs in scene.blockers(pick) for b in bs)
+            row["blockers"] = "; ".join(f"{k} {v}" for k, v in tally.most_common(4))
+        rows.append(row)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / "unreachable.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["index"])
+        w.writeheader()
+        w.writerows(rows)
+    return rows
+
+
+def unreachable_summary(rows: list[dict]) -> str:
+    """The report in 10 degree latitude bands: how many way-points, how many of them have a
+    configuration valid at zero padding, and the most common first blocker."""
+    from collections import Counter
+
+    bands: dict[int, list[dict]] = {}
+    for r in rows:
+        bands.setdefault(int(math.floor(abs(r["latitude_deg"]) / 10.0)) * 10, []).append(r)
+    lines = ["| latitude (deg, either hemisphere) | unreachable | of them reachable at zero padding | "
+             "what blocks most configurations (configurations blocked, summed) |", "|---|---|---|---|"]
+    for lo in sorted(bands):
+        rs = bands[lo]
+        tally: Counter = Counter()
+        for r in rs:
+            for part in filter(None, r["blockers"].split("; ")):
+                name, _, count = part.rpartition(" ")
+                tally[name] += int(count)
+        lines.append(f"| {lo} to {lo + 10} | {len(rs)} | {sum(r['valid_at_zero_padding'] > 0 for r in rs)} | "
+                     + ", ".join(f"{k} ({v})" for k, v in tally.most_common(3)) + " |")
+    return "\n".join(lines)

@@ -143,6 +143,8 @@ class PlanningScene:
             ``scenario.planning.scene``.
         extra_boxes: further axis-aligned obstacle boxes (lab frame, e.g. a fixture or a test
             obstacle), added to every variant and checked against every link, the base included.
+        beam: False leaves the beam box out of the obstacles (the physical objects only: what
+            a retreat after a reflex must not touch).
 
     Attributes: ``variant``; ``obstacles`` (``Obstacle``, the beam included when the variant
     has it); ``beam`` (the beam box, also for the variant without it); ``capsules``
@@ -150,7 +152,7 @@ class PlanningScene:
     Not thread-safe (the fcl objects are moved in place): one scene per thread or process.
     """
 
-    def __init__(self, scenario, variant: str | None = None, extra_boxes: Sequence[LabBox] = ()):
+    def __init__(self, scenario, variant: str | None = None, extra_boxes: Sequence[LabBox] = (), beam: bool = True):
         variant = scenario.planning.scene if variant is None else variant
         if variant not in VARIANTS:
             raise ValueError(f"planning scene variant {variant!r}: unknown, allowed: {', '.join(VARIANTS)}")
@@ -183,7 +185,7 @@ class PlanningScene:
                 links = TABLE_LINKS if b.kind == "table" else ALL_LINKS
                 obstacles.append(Obstacle(b.name, b.kind, tuple(map(float, b.size_m)),
                                           tuple(map(float, b.centre_m)), links, pad))
-        if variant in ("full", "table_only"):
+        if variant in ("full", "table_only") and beam:
             obstacles.append(self.beam)
         names = {o.name for o in obstacles}
         for b in extra_boxes:
@@ -605,6 +607,40 @@ class PlanningScene:
                 return (f"{_link_name(ci.link)} ({ci.name}) vs {_link_name(cj.link)} ({cj.name}): self-collision "
                         f"(padding {self.self_collision_padding_m:g} m each)")
         return None
+
+    def blockers(self, qs) -> list[set[str]]:
+        """For each configuration (N, 7) rad: the parts and objects that keep it from being
+        valid, decided on the exact geometry (link hulls and holder primitives, the scene's
+        paddings): labels "link 7 / beam", "link 5 / link 7", "holder / table", and
+        "joint limits". Slow (every pair is checked): for diagnostics. Needs
+        ``planning.link_geometry = "hulls"``."""
+        if self.hulls is None:
+            raise ValueError("blockers needs the exact geometry (planning.link_geometry = 'hulls')")
+        qs = np.asarray(qs, dtype=float).reshape(-1, 7)
+        frames = self._frames(qs)
+        frames[:, 0] = self.base
+        n = len(qs)
+        out: list[set[str]] = [set() for _ in range(n)]
+        for i in np.flatnonzero(~((qs >= self.q_min) & (qs <= self.q_max)).all(axis=1)):
+            out[i].add("joint limits")
+        for k, o in enumerate(self.obstacles):
+            for link in o.links:
+                if link == 0:
+                    continue
+                ok = self.hulls.clear_of_boxes(frames[:, link], np.full(n, link), np.full(n, k),
+                                               np.full(n, o.padding_m))
+                for i in np.flatnonzero(~ok):
+                    out[i].add(f"{_link_name(link)} / {o.name}")
+        for a, b in self.self_pairs:
+            if (a, b) == (5, 7):
+                ok = self.hulls.links57_clear(qs[:, 5], qs[:, 6], frames[:, 5], frames[:, 7],
+                                              self.self_collision_padding_m)
+            else:
+                ok = self.hulls.pairs_clear(frames[:, a], np.full(n, a), frames[:, b], np.full(n, b),
+                                            self.self_collision_padding_m)
+            for i in np.flatnonzero(~ok):
+                out[i].add(f"{_link_name(a)} / {_link_name(b)}")
+        return out
 
     def clearance(self, q) -> float:
         """Smallest signed distance (m) at q (rad) between the padded capsules and the obstacles

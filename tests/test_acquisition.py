@@ -317,3 +317,54 @@ def test_camera_error_while_waiting_after_a_monitor_stop_is_journaled_and_fails_
     assert err["waypoint"] == 3 and err["error"] == "RuntimeError: frame didn't arrive within 5000 ms"
     assert recs[2]["camera_error"] == err["error"] and recs[2]["camera_errors"] >= 20  # every read failed
     assert "monitor_clear" not in [r["type"] for r in recs]  # never resumed on a missing picture
+
+
+def test_the_path_home_backs_out_of_the_padding_the_recovery_moved_into(planned, tmp_path):
+    """After a reflex the recovery may move the arm into the planner's padding, where no plan
+    may start: the path home then first goes straight back to the stop pose (clear on the exact
+    geometry without padding), and plans home from there. A pose that actually collides has
+    no path home (NoPath: the run stops)."""
+    from drivers.sim_arm import SimArmDriver
+    from hil.acquisition import NoPath
+
+    sc, plan = planned
+    scene = PlanningScene(sc)
+    drv = SimArmDriver(sc)
+    try:
+        acq = Acquisition(sc, plan, drv, tmp_path / "run", scene=scene, log=lambda s: None, progress=False)
+        rng = np.random.default_rng(11)
+        found = None
+        for i in rng.permutation(np.flatnonzero(plan.status == "planned")):
+            q_stop = plan.q[i]
+            for _ in range(40):
+                q_now = q_stop + rng.uniform(-0.01, 0.01, 7)
+                if not scene.is_valid(q_now) and acq._scene_with(beam=False, link_padding_m=0.0, self_collision_padding_m=0.0, box_model_check=False).segment_valid(q_now, q_stop, 0.005):
+                    found = (q_now, q_stop)
+                    break
+            if found:
+                break
+        assert found, "no recovery offset of the plan's poses lands in the padding"
+        q_now, q_stop = found
+        acq._last_path = None  # no motion to retrace: the way out is the stop pose
+        path = acq._home_path(q_now, q_stop)
+        assert np.array_equal(path[0], q_now) and np.array_equal(path[1], q_stop)
+        assert np.allclose(path[-1], acq.home)
+        assert all(scene.segment_valid(a, b, 0.005) for a, b in zip(path[1:-1], path[2:], strict=True))
+        inside = np.array([0.0, 1.7, 0.0, -2.0, 0.0, 1.5, 0.78])  # the forearm in the table top
+        assert not acq._scene_with(beam=False, link_padding_m=0.0, self_collision_padding_m=0.0, box_model_check=False).is_valid(inside)
+        with pytest.raises(NoPath):
+            acq._home_path(inside, q_stop)
+    finally:
+        drv.close()
+
+
+def test_the_way_back_retraces_the_stopped_motion(planned, tmp_path):
+    sc, plan = planned
+    acq = Acquisition(sc, plan, None, tmp_path / "run", scene=PlanningScene(sc), log=lambda s: None, progress=False)
+    path = np.array([np.zeros(7), np.full(7, 0.1), np.full(7, 0.2), np.full(7, 0.4)])
+    assert len(acq._way_back(np.full(7, 0.15))) == 1  # no motion executed yet: only the stop pose
+    acq._last_path = path
+    back = acq._way_back(np.full(7, 0.3))  # stopped between the third and the fourth way-point
+    assert np.allclose(back, [np.full(7, 0.3), path[2], path[1], path[0]])
+    assert len(acq._way_back(np.full(7, 0.3) + [0.01, 0, 0, 0, 0, 0, 0])) == 4  # braked off the line a little
+    assert len(acq._way_back(np.full(7, 0.3) + [0.2, 0, 0, 0, 0, 0, 0])) == 1  # not on that motion

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.config import scenario_from_dict
+from drivers.errors import ArmError
 from drivers.robot_model import limits_for
 from drivers.sim_arm import SimArmDriver
 from hil.acquisition import Acquisition
@@ -44,6 +45,8 @@ def _box_self_collision_reflexes(sc, plan, run_dir):
     drv = SimArmDriver(sc)
     try:
         Acquisition(sc, plan, drv, run_dir, log=lambda s: None, progress=False).run()
+    except ArmError:  # a box this strict may trip on the way home too often: the run stops, journaled
+        pass
     finally:
         drv.close()
     return [r for r in read_journal(run_dir / "journal.jsonl") if r["type"] == "reflex"

@@ -213,3 +213,19 @@ def test_a_plan_keeps_the_padding_from_every_object_measured_on_the_meshes(tmp_p
                     checked += 1
     assert checked > 300
     assert worst >= -1e-4, worst
+
+
+def test_blockers_name_what_keeps_a_configuration_invalid(scene):
+    home = np.radians(np.array(scene.scenario.robot.home_deg, dtype=float))
+    forearm_in_table = np.array([0.0, 1.7, 0.0, -2.0, 0.0, 1.5, 0.78])
+    beyond = home.copy()
+    beyond[0] = LIM.q_max[0] + 0.1
+    rng = np.random.default_rng(12)
+    qs = np.vstack([home, forearm_in_table, beyond, rng.uniform(LIM.q_min, LIM.q_max, (300, 7))])
+    got = scene.blockers(qs)
+    assert got[0] == set() and scene.is_valid(home)
+    assert "link 5 / table" in got[1]
+    assert "joint limits" in got[2]
+    valid = scene.valid_many(qs)
+    for b, v in zip(got, valid, strict=True):  # no blocker exactly when valid
+        assert (not b) == bool(v), b

@@ -19,11 +19,14 @@ def test_padding_sweep_writes_table_csv_and_plot(tmp_path):
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     rows = list(csv.DictReader(open(tmp_path / "out" / "padding.csv")))
-    assert len(rows) == 8  # 2 paddings x 4 cases
+    assert len(rows) == 12  # 2 paddings x 4 cases, and the 4 cases planned against the box's model too
     for r in rows:
         assert int(r["planned"]) <= int(r["potential"]) and int(r["executed"]) <= int(r["planned"])
         assert int(r["executed"]) + int(r["reflex_losses"]) <= int(r["planned"])
-    by = {(r["gripper"], r["trajectory"], float(r["padding_mm"])): int(r["planned"]) for r in rows}
+    by = {(r["gripper"], r["trajectory"], float(r["padding_mm"])): int(r["planned"]) for r in rows
+          if r["box_model"] == "False"}
+    boxed = [r for r in rows if r["box_model"] == "True"]
+    assert len(boxed) == 4 and all(float(r["padding_mm"]) == 10.0 for r in boxed)
     for g, t in {(r["gripper"], r["trajectory"]) for r in rows}:
         assert by[(g, t, 20.0)] <= by[(g, t, 0.0)]  # more padding never reaches more
     assert (tmp_path / "out" / "padding.png").stat().st_size > 10_000
