@@ -31,8 +31,8 @@ import hashlib
 import fcl
 import numpy as np
 
-from drivers.link_geometry import (PAIR_TABLE_STEP, coarse_vertices, hull_fcl, hulls_fingerprint, hulls_of,
-                                   inner_planes, pair_table)
+from drivers.link_bounds import PAIR_TABLE_STEP, coarse_vertices, inner_planes, pair_table
+from drivers.link_geometry import hull_fcl, hulls_fingerprint, hulls_of
 
 HOLDER_LINK = 8
 _CHUNK = 256  # poses per numpy batch
@@ -83,8 +83,6 @@ class HullNarrowPhase:
         self.table57 = pair_table()
         #: sha256 of every hull's vertices and faces and the holder's primitives
         self.fingerprint = hull_fingerprint(self.holder)
-        #: fcl calls made (for the benchmarks and tests: how much the numpy steps decide)
-        self.fcl_calls = 0
 
     # -- placing --------------------------------------------------------------------------
     def _place(self, link: int, frame: np.ndarray) -> list:
@@ -104,13 +102,12 @@ class HullNarrowPhase:
         v = self.verts[link] if verts is None else verts
         return v @ frames[:, :3, :3].transpose(0, 2, 1) + frames[:, None, :3, 3]
 
-    def _interval(self, link: int, frames: np.ndarray, u: np.ndarray, pts: np.ndarray | None = None):
+    def _interval(self, link: int, frames: np.ndarray, u: np.ndarray):
         """Extent (lo, hi) of the part along directions ``u`` (m, 3), m: the support function
         of the hull vertices, or of the holder's cylinders (exact: centre +- half length
         |a.u| +- radius sqrt(|u|^2 - (a.u)^2))."""
         if link != HOLDER_LINK:
-            p = self._points(link, frames) if pts is None else pts
-            s = (p @ u[:, :, None])[..., 0]
+            s = (self._points(link, frames) @ u[:, :, None])[..., 0]
             return s.min(axis=1), s.max(axis=1)
         world = frames[:, None] @ self._cyl_local[None]  # (m, H, 4, 4)
         c = np.einsum("mhi,mi->mh", world[..., :3, 3], u)
@@ -120,7 +117,6 @@ class HullNarrowPhase:
 
     def distance(self, a: list, b: list) -> float:
         """Smallest signed distance between two lists of placed fcl objects, m."""
-        self.fcl_calls += len(a) * len(b)
         return min(fcl.distance(x, y, self._req, fcl.DistanceResult()) for x in a for y in b)
 
     # -- against boxes ---------------------------------------------------------------------
@@ -215,7 +211,7 @@ class HullNarrowPhase:
         (rad; ``frames5``/``frames7`` their lab frames for the undecided ones): (M,) bool.
 
         Their distance depends on q6 and q7 alone: the nearest node of the shipped table
-        (``drivers.link_geometry.pair_table``, 1 degree) decides when it is farther from the
+        (``drivers.link_bounds.pair_table``, 1 degree) decides when it is farther from the
         padding than the distance can change between node and query (plus 2e-4 m for fcl's
         accuracy); fcl decides the rest."""
         t = self.table57

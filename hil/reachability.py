@@ -218,13 +218,49 @@ def _padding_plot(rows: list[dict], path: Path) -> None:
 # ---------------------------------------------------------------------------------------
 # why way-points are unreachable
 
+def blockers(scene, qs) -> list[set[str]]:
+    """For each configuration (N, 7) rad: the parts and objects that keep it from being valid
+    in ``scene`` (a ``PlanningScene`` on the exact geometry, its paddings): labels such as
+    "link 7 / beam", "link 5 / link 7", "holder / table", and "joint limits". Slow (every pair
+    is checked): for diagnostics."""
+    from drivers.robot_model import forward_kinematics
+
+    if scene.hulls is None:
+        raise ValueError("blockers needs the exact geometry (planning.link_geometry = 'hulls')")
+    qs = np.asarray(qs, dtype=float).reshape(-1, 7)
+    frames = np.array([forward_kinematics(q, scene.base) for q in qs])
+    n = len(qs)
+
+    def name(link: int) -> str:
+        return "holder" if link == 8 else f"link {link}"
+    out: list[set[str]] = [set() for _ in range(n)]
+    for i in np.flatnonzero(~((qs >= scene.q_min) & (qs <= scene.q_max)).all(axis=1)):
+        out[i].add("joint limits")
+    for k, o in enumerate(scene.obstacles):
+        for link in o.links:
+            if link == 0:
+                continue
+            ok = scene.hulls.clear_of_boxes(frames[:, link], np.full(n, link), np.full(n, k), np.full(n, o.padding_m))
+            for i in np.flatnonzero(~ok):
+                out[i].add(f"{name(link)} / {o.name}")
+    pad = scene.self_collision_padding_m
+    for a, b in scene.self_pairs:
+        if (a, b) == (5, 7):
+            ok = scene.hulls.links57_clear(qs[:, 5], qs[:, 6], frames[:, 5], frames[:, 7], pad)
+        else:
+            ok = scene.hulls.pairs_clear(frames[:, a], np.full(n, a), frames[:, b], np.full(n, b), pad)
+        for i in np.flatnonzero(~ok):
+            out[i].add(f"{name(a)} / {name(b)}")
+    return out
+
+
 def unreachable_report(scenario: Scenario, plan, out_dir: Path, sample: int = 400, seed: int = 0) -> list[dict]:
     """For every way-point the plan marks unreachable: what blocks its configurations.
 
     The complete search's configurations of the way-point (the completeness grid,
     ``planning.ik_roll_step_deg`` x ``planning.ik_q7_step_deg``, every branch, within the
     official limits; up to ``sample`` of them, drawn with ``seed``) are checked pair by pair
-    on the exact geometry (``PlanningScene.blockers``), once at the scenario's paddings and
+    on the exact geometry (``blockers``), once at the scenario's paddings and
     once at zero padding. Per way-point: its latitude about the holder axis (deg), how many
     configurations the grid has within the limits, how many are valid at zero padding (so the
     padding alone blocks them), and the blockers that stop the most configurations, ranked by
@@ -263,7 +299,7 @@ def unreachable_report(scenario: Scenario, plan, out_dir: Path, sample: int = 40
             row["checked"] = len(pick)
             row["valid"] = int(scene.valid_many(pick).sum())
             row["valid_at_zero_padding"] = int(bare.valid_many(pick).sum())
-            tally = Counter(b for bs in scene.blockers(pick) for b in bs)
+            tally = Counter(b for bs in blockers(scene, pick) for b in bs)
             row["blockers"] = "; ".join(f"{k} {v}" for k, v in tally.most_common(4))
         rows.append(row)
     out_dir = Path(out_dir)

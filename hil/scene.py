@@ -608,40 +608,6 @@ class PlanningScene:
                         f"(padding {self.self_collision_padding_m:g} m each)")
         return None
 
-    def blockers(self, qs) -> list[set[str]]:
-        """For each configuration (N, 7) rad: the parts and objects that keep it from being
-        valid, decided on the exact geometry (link hulls and holder primitives, the scene's
-        paddings): labels "link 7 / beam", "link 5 / link 7", "holder / table", and
-        "joint limits". Slow (every pair is checked): for diagnostics. Needs
-        ``planning.link_geometry = "hulls"``."""
-        if self.hulls is None:
-            raise ValueError("blockers needs the exact geometry (planning.link_geometry = 'hulls')")
-        qs = np.asarray(qs, dtype=float).reshape(-1, 7)
-        frames = self._frames(qs)
-        frames[:, 0] = self.base
-        n = len(qs)
-        out: list[set[str]] = [set() for _ in range(n)]
-        for i in np.flatnonzero(~((qs >= self.q_min) & (qs <= self.q_max)).all(axis=1)):
-            out[i].add("joint limits")
-        for k, o in enumerate(self.obstacles):
-            for link in o.links:
-                if link == 0:
-                    continue
-                ok = self.hulls.clear_of_boxes(frames[:, link], np.full(n, link), np.full(n, k),
-                                               np.full(n, o.padding_m))
-                for i in np.flatnonzero(~ok):
-                    out[i].add(f"{_link_name(link)} / {o.name}")
-        for a, b in self.self_pairs:
-            if (a, b) == (5, 7):
-                ok = self.hulls.links57_clear(qs[:, 5], qs[:, 6], frames[:, 5], frames[:, 7],
-                                              self.self_collision_padding_m)
-            else:
-                ok = self.hulls.pairs_clear(frames[:, a], np.full(n, a), frames[:, b], np.full(n, b),
-                                            self.self_collision_padding_m)
-            for i in np.flatnonzero(~ok):
-                out[i].add(f"{_link_name(a)} / {_link_name(b)}")
-        return out
-
     def clearance(self, q) -> float:
         """Smallest signed distance (m) at q (rad) between the padded capsules and the obstacles
         they are checked against, and between the padded capsules of every self pair;

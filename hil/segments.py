@@ -105,9 +105,6 @@ class _SegmentMotionValidator(ob.MotionValidator):
         return self._scene.segment_valid(_state_array(s1), _state_array(s2), self._step)
 
 
-_STATS: list | None = None  # (iterations, solved) per query, when a benchmark or test collects them
-
-
 def _rrt_attempt(scene, q0: np.ndarray, q1: np.ndarray, planning: PlanningConfig, seed: int,
                  motion_check: str) -> np.ndarray | None:
     """One RRTConnect query plus simplification; (k, 7) rad, or None when not solved in time."""
@@ -143,8 +140,6 @@ def _rrt_attempt(scene, q0: np.ndarray, q1: np.ndarray, planning: PlanningConfig
             calls[0] += 1
             return calls[0] > planning.rrt_iterations or time.perf_counter() > deadline
         ss.solve(ob.PlannerTerminationCondition(stop))
-        if _STATS is not None:
-            _STATS.append((calls[0], ss.haveExactSolutionPath()))
         if not ss.haveExactSolutionPath():
             return None
         ss.simplifySolution(0.0)  # 0: simplifyMax, no time limit (deterministic)

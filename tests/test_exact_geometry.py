@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from drivers.config import load_scenario, scenario_from_dict
-from drivers.link_geometry import (ArmHulls, coarse_vertices, hulls_fingerprint, hulls_of, link7_in_link5, link_mesh,
-                                   link_reach, pair_table)
+from drivers.link_bounds import coarse_vertices, link7_in_link5, pair_table
+from drivers.link_geometry import ArmHulls, hulls_fingerprint, hulls_of, link_mesh, link_reach
 from drivers.robot_model import (JOINT_ORIGINS, forward_kinematics, holder_capsules, holder_primitives, limits_for,
                                  transform)
 from hil.scene import PlanningScene
@@ -86,7 +86,7 @@ def test_pair_decisions_equal_fcl(scene):
 
 def test_the_link57_table_is_these_hulls_and_decides_like_fcl(scene):
     t = pair_table()
-    assert t.fingerprint == hulls_fingerprint(), "stale table: run drivers.link_geometry.write_pair_table()"
+    assert t.fingerprint == hulls_fingerprint(), "stale table: run drivers.link_bounds.write_pair_table()"
     a, b = ArmHulls([5]).objects, ArmHulls([7]).objects
     rng = np.random.default_rng(6)
     for i, j in zip(rng.integers(0, len(t.q6), 20), rng.integers(0, len(t.q7), 20), strict=True):  # nodes
@@ -222,10 +222,34 @@ def test_blockers_name_what_keeps_a_configuration_invalid(scene):
     beyond[0] = LIM.q_max[0] + 0.1
     rng = np.random.default_rng(12)
     qs = np.vstack([home, forearm_in_table, beyond, rng.uniform(LIM.q_min, LIM.q_max, (300, 7))])
-    got = scene.blockers(qs)
+    from hil.reachability import blockers
+
+    got = blockers(scene, qs)
     assert got[0] == set() and scene.is_valid(home)
     assert "link 5 / table" in got[1]
     assert "joint limits" in got[2]
     valid = scene.valid_many(qs)
     for b, v in zip(got, valid, strict=True):  # no blocker exactly when valid
         assert (not b) == bool(v), b
+
+
+def test_the_why_report_names_what_blocks_the_unreachable_way_points(tmp_path):
+    """``unreachable_report`` on a small plan: one row per unreachable way-point; a way-point
+    the complete search marked unreachable has no valid configuration among those drawn, and
+    every row that drew some names its blockers."""
+    from hil.planner import plan_acquisition
+    from hil.reachability import unreachable_report, unreachable_summary
+
+    sc = load_scenario("configs/default.toml", ("trajectory.n_side=2", "planning.workers=1",
+                                                f"planning.cache_dir='{tmp_path}'"))
+    plan = plan_acquisition(sc, progress=False, log=lambda s: None).plan
+    rows = unreachable_report(sc, plan, tmp_path / "why", sample=40)
+    assert [r["index"] for r in rows] == [i for i, s in enumerate(plan.status) if s != "planned"]
+    assert rows, "this plan has unreachable way-points"
+    for r in rows:
+        if r["status"] == "unreachable_ik":
+            assert r["valid"] == 0
+        if r["checked"]:
+            assert r["blockers"]
+    assert (tmp_path / "why" / "unreachable.csv").is_file()
+    assert "| latitude" in unreachable_summary(rows)

@@ -13,29 +13,15 @@ import pybullet
 import pytest
 
 from drivers.config import HolderConfig, RobotConfig, Scenario
-from drivers.robot_model import (base_transform, forward_kinematics, holder_frames, home_rad, limits_for,
+from drivers.robot_model import (forward_kinematics, holder_frames, home_rad, limits_for,
                                  transform)
 from sim.lab import PANDA_URDF, Contact, Lab
+from tests.labs import lab_base
 
 STATIC = ("table", "source_housing", "detector_housing", "floor",
           "wall_x_minus", "wall_x_plus", "wall_y_minus", "wall_y_plus")
 
 
-@pytest.fixture(scope="module")
-def lab():
-    with Lab(Scenario(), gui=False) as lab:
-        yield lab
-
-
-@pytest.fixture
-def fresh_lab():
-    """A lab of its own for tests that change the obstacles."""
-    with Lab(Scenario(), gui=False) as lab:
-        yield lab
-
-
-def _base(s: Scenario) -> np.ndarray:
-    return base_transform(s.lab.robot_base_xyz_m, math.radians(s.lab.robot_base_yaw_deg))
 
 
 def _box_faces(lab: Lab, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +96,7 @@ def test_link_frames_match_robot_model(lab):
     s = lab.scenario
     lim = limits_for(s.robot.model)
     rng = np.random.default_rng(12345)
-    base = _base(s)
+    base = lab_base(s)
     for _ in range(20):
         q = rng.uniform(lim.q_min, lim.q_max)
         ours = forward_kinematics(q, base)

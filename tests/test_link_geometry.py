@@ -3,7 +3,6 @@ against a fresh computation, fcl against pybullet's lab, and against the old cap
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -14,8 +13,8 @@ import pytest
 
 from drivers import link_geometry as lg
 from drivers.config import Scenario
-from drivers.robot_model import LINK_CAPSULES, base_transform, capsule_frame, forward_kinematics, limits_for
-from sim.lab import Lab
+from drivers.robot_model import LINK_CAPSULES, capsule_frame, forward_kinematics, limits_for
+from tests.labs import lab_base
 
 ROOT = Path(__file__).resolve().parent.parent
 LIM = limits_for("panda")
@@ -27,21 +26,6 @@ def meshes():
     return {k: lg.link_mesh(k) for k in range(lg.LINK_COUNT)}
 
 
-@pytest.fixture(scope="module")
-def lab():
-    with Lab(Scenario(), gui=False) as lab:
-        yield lab
-
-
-@pytest.fixture
-def fresh_lab():
-    """A lab of its own for a test that changes the obstacles."""
-    with Lab(Scenario(), gui=False) as lab:
-        yield lab
-
-
-def _base(s: Scenario) -> np.ndarray:
-    return base_transform(s.lab.robot_base_xyz_m, math.radians(s.lab.robot_base_yaw_deg))
 
 
 def _min_distance(a: list, b: list, req=None) -> float:
@@ -171,7 +155,7 @@ def test_link_reach():
 def test_arm_hulls_follow_forward_kinematics():
     rng = np.random.default_rng(3)
     q = rng.uniform(LIM.q_min, LIM.q_max)
-    base = _base(Scenario())
+    base = lab_base(Scenario())
     frames = forward_kinematics(q, base)
     arm = lg.ArmHulls()
     assert len(arm.objects) == len(lg.link_hulls()) and list(arm.links) == [h.link for h in lg.link_hulls()]

@@ -95,7 +95,7 @@ def test_capsules_follow_the_shared_forward_kinematics(full):
     for q in rng.uniform(full.q_min, full.q_max, (20, 7)):
         frames = forward_kinematics(q, LAB_BASE)
         segs = full.capsule_segments(q)
-        for cap, seg in zip(full.capsules, segs):
+        for cap, seg in zip(full.capsules, segs, strict=True):
             t = frames[cap.link]
             expect = [(t @ np.array([*p, 1.0]))[:3] for p in (cap.p0_m, cap.p1_m)]
             np.testing.assert_allclose(seg, expect, atol=1e-12)
@@ -207,7 +207,7 @@ def test_valid_many_and_first_collision_agree_with_is_valid(full):
     np.testing.assert_array_equal(full.valid_many(qs), single)
     np.testing.assert_array_equal([full.first_collision(q) is None for q in qs[:400]], single[:400])
     # the clearance's sign is the validity (within limits; fcl's boolean test is good to 1e-6 m)
-    for q, v in zip(qs[:300], single[:300]):
+    for q, v in zip(qs[:300], single[:300], strict=True):
         c = full.clearance(q)
         if abs(c) > 1e-6:
             assert (c > 0) == v, (c, v)
