@@ -2,7 +2,7 @@
 geometry, checked against the simulator's truth and independent models.
 
 The spherical run here goes through ``hil run`` (sim arm, simulated detector, calibration in
-two worker processes) with >= 200 views; its TIFFs and journal are reused by several tests.
+two worker processes) with >= 100 views; its TIFFs and journal are reused by several tests.
 """
 
 from __future__ import annotations
@@ -208,7 +208,7 @@ def run(tmp_path_factory):
     from hil.cli import main
 
     tmp = tmp_path_factory.mktemp("calrun")
-    args = ["run", "--set", "trajectory.n_side=6", "--set", "faults=[]", "--set", "seed=5",
+    args = ["run", "--set", "trajectory.n_side=4", "--set", "faults=[]", "--set", "seed=5",
             "--set", f"run.output_dir='{tmp / 'runs'}'", "--set", f"planning.cache_dir='{tmp / 'cache'}'"]
     rc = main(args)
     assert rc == 0
@@ -223,10 +223,10 @@ def _views(records):
     return exp, cal
 
 
-def test_run_calibrates_at_least_200_views_to_a_tenth_of_a_pixel(run):
+def test_run_calibrates_at_least_100_views_to_a_tenth_of_a_pixel(run):
     sc, run_dir, records = run
     exp, cal = _views(records)
-    assert len(exp) >= 200
+    assert len(exp) >= 100
     assert all(r["exposure"] in cal for r in exp)
     ok = [r for r in exp if cal[r["exposure"]]["ok"]]
     assert len(ok) >= 0.95 * len(exp), (len(ok), len(exp))

@@ -87,31 +87,63 @@ def test_injected_reflex_arrives_as_motion_aborted_then_recovery(arm, server):
     assert arm.execute(time_path(np.array([q0, home_rad(scenario("x"))]), LIM, 0.5)).completed
 
 
+def tolerating_stalls(arm, motion, tries: int = 3):
+    """Run ``motion()`` (one or more motions from the arm's present pose) and return its result.
+
+    The tests that use this check the driver's logic (braking, stopping), not real time. On the
+    2-core CI machine the client is sometimes stalled beyond the box's 20-cycle bridge; the box
+    then ends the motion in communication_constraints_violation, as a real box would. Only that
+    reflex, and only that reflex alone, is recovered from and the whole motion retried; any
+    other error fails the test.
+    """
+    for attempt in range(tries):
+        try:
+            return motion()
+        except MotionAborted as exc:
+            if exc.errors.names != ("communication_constraints_violation",) or attempt == tries - 1:
+                raise
+            arm.automatic_error_recovery()
+            assert arm.read_state().robot_mode.name == "IDLE"
+    raise AssertionError("unreachable")
+
+
 def test_stop_condition_and_stop_from_another_thread_brake_to_rest(arm):
-    seen = []
+    def by_condition():
+        seen = []
 
-    def cond(st):
-        seen.append(st.control_command_success_rate)
-        return "test: stop here" if len(seen) == 200 else None
+        def cond(st):
+            seen.append(st.control_command_success_rate)
+            return "test: stop here" if len(seen) == 200 else None
 
-    traj = time_path(np.array([arm.read_state().q, arm.read_state().q + 3 * STEP]), LIM, 0.5)
-    res = arm.execute(traj, cond)
+        q0 = arm.read_state().q
+        traj = time_path(np.array([q0, q0 + 3 * STEP]), LIM, 0.5)
+        return traj, arm.execute(traj, cond), seen
+
+    traj, res, seen = tolerating_stalls(arm, by_condition)
     assert not res.completed and res.stop_reason == "test: stop here"
     assert res.cycles < len(traj.positions)
     assert np.abs(arm.read_state().dq).max() < 1e-6
     assert min(seen) > 0.9
-    q0 = arm.read_state().q
-    traj = time_path(np.array([q0, q0 - 5 * STEP]), LIM, 0.5)
-    assert len(traj.positions) > 800  # the 0.4 s timer fires well inside the motion, even on a loaded machine
-    timer = threading.Timer(0.4, arm.stop)
-    timer.start()
-    res = arm.execute(traj)
-    timer.join()
+
+    def by_stop():
+        q0 = arm.read_state().q
+        traj = time_path(np.array([q0, home_rad(scenario("x")) - 4 * STEP]), LIM, 0.5)
+        assert len(traj.positions) > 800  # the 0.4 s timer fires well inside the motion, even on a loaded machine
+        timer = threading.Timer(0.4, arm.stop)
+        timer.start()
+        try:
+            return traj, arm.execute(traj)
+        finally:
+            timer.join()
+
+    traj, res = tolerating_stalls(arm, by_stop)
     assert not res.completed and res.stop_reason == "stop() called"
     assert res.cycles < len(traj.positions)  # cut short: the box took fewer commands than the motion has
     st = arm.read_state()
     assert st.robot_mode.name == "IDLE" and np.abs(st.dq).max() < 1e-6
-    assert arm.execute(time_path(np.array([st.q, home_rad(scenario("x"))]), LIM, 0.5)).completed
+    assert tolerating_stalls(arm, lambda: arm.execute(time_path(np.array([arm.read_state().q,
+                                                                          home_rad(scenario("x"))]),
+                                                                LIM, 0.5))).completed
 
 
 def test_short_acquisition_through_pylibfranka_matches_the_in_process_run(tmp_path):

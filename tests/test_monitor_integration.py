@@ -112,9 +112,12 @@ def test_small_spherical_run_with_an_empty_hutch_has_no_stops(tmp_path):
     from hil.journal import read_journal
     from hil.planner import plan_acquisition
 
-    sc = scenario_from_dict({"seed": 3, "cameras": {"backend": "sim"}, "trajectory": {"n_side": 2},
+    # N_side = 1: the 12 HEALPix base pixels, spread over the whole sphere (the full 1200-view
+    # run is the slow test below)
+    sc = scenario_from_dict({"seed": 3, "cameras": {"backend": "sim"}, "trajectory": {"n_side": 1},
                              "planning": {"workers": 1, "cache_dir": str(tmp_path / "cache")}})
     plan = plan_acquisition(sc, progress=False, log=lambda s: None).plan
+    assert plan.planned.sum() >= 6
     drv = SimArmDriver(sc)
     try:
         guard = MonitorGuard(CollisionMonitor(sc), make_cameras(sc, drv), sc.cameras.fps, sc.monitor.horizon_s)
