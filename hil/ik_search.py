@@ -71,6 +71,10 @@ class ViewSolutions:
         return len(self.q)
 
 
+#: Links whose clearance of the lab objects ``links_clear`` decides before the solve (8 = holder).
+PRECHECKED_LINKS = (6, 7, 8)
+
+
 class ViewSearch:
     """Exhaustive grid IK of views for one scenario.
 
@@ -83,7 +87,10 @@ class ViewSearch:
             (``PlanningScene.links_clear``): the part of the validity that one link's pose
             decides. Link 7 and the holder are fixed by the flange pose (so by the roll), link
             6 by the roll and q7; rolls and (roll, q7) cells it rejects are not solved. It must
-            never reject what ``is_valid_many`` accepts (the tests compare both).
+            never reject what ``is_valid_many`` accepts (the tests compare both). With it,
+            ``is_valid_many`` is called with ``skip_obstacle_links=PRECHECKED_LINKS`` (it must
+            take that keyword, as ``PlanningScene.valid_many`` does): those links' clearance
+            of the lab objects is not checked twice.
     """
 
     def __init__(self, scenario: Scenario, grid: SearchGrid,
@@ -143,7 +150,10 @@ class ViewSearch:
         cand, r_idx, b_idx = cand[lim], r_idx[lim], b_idx[lim]
         if len(cand) == 0:
             return ViewSolutions(np.zeros((0, 7)), np.zeros(0), np.zeros(0, dtype=int), 0)
-        valid = np.asarray(self._valid(cand), dtype=bool)
+        if self._links_clear is not None:  # links 6, 7 and the holder passed links_clear above
+            valid = np.asarray(self._valid(cand, skip_obstacle_links=PRECHECKED_LINKS), dtype=bool)
+        else:
+            valid = np.asarray(self._valid(cand), dtype=bool)
         return ViewSolutions(cand[valid], self._rolls[r_idx[valid]], b_idx[valid], len(cand))
 
 

@@ -84,18 +84,17 @@ def optimised_order(indices: Sequence[int], candidates: Sequence[np.ndarray], st
     # nearest neighbour over (way-point, candidate) pairs
     owner = np.concatenate([np.full(len(candidates[i]), k) for k, i in enumerate(idx)])
     allq = np.vstack([np.asarray(candidates[i]) for i in idx])
-    visited = np.zeros(n, dtype=bool)
     seq_wp, seq_q = [], []
     cur = np.asarray(start_q, dtype=float)
     for _ in range(n):
         t = segment_time_estimate(cur[None], allq, limits)
-        t[visited[owner]] = np.inf
-        best = int(np.argmin(t))
+        best = int(np.argmin(t))  # the rows keep their order: ties still go to the lower index
         k = int(owner[best])
-        visited[k] = True
         seq_wp.append(k)
         seq_q.append(allq[best])
         cur = allq[best]
+        left = owner != k  # drop the visited way-point's candidates
+        owner, allq = owner[left], allq[left]
     # 2-opt on the chosen configurations (reversing a stretch keeps its candidates). The
     # start pose is node n, fixed first in the tour: a reversal right after it changes the
     # first leg (cost start_cost) and so the first way-point; the tour is open at the end.

@@ -17,6 +17,7 @@ The plan is cached under the environment and request identifiers (``hil.plan_sto
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -102,6 +103,7 @@ def _ik_chunk(args) -> list[tuple[np.ndarray, int]]:
 
 
 def _segment_chunk(args) -> list:
+    """Per job (q0, q1, seed): ((waypoints, method) or None, the clearance of q1 in m)."""
     from hil.segments import plan_segment
 
     scenario, jobs = args
@@ -109,25 +111,17 @@ def _segment_chunk(args) -> list:
     res = []
     for q0, q1, seed in jobs:
         sp = plan_segment(scene, q0, q1, scenario.planning, seed)
-        res.append(None if sp is None else (sp.waypoints, sp.method))
+        res.append((None if sp is None else (sp.waypoints, sp.method), scene.clearance(q1)))
     return res
 
 
-def _map(fn, jobs: list, workers: int, label: str, progress: bool) -> list:
-    """Run ``fn`` over ``jobs`` (each returning a list) in ``workers`` processes, in order."""
+def _map(fn, jobs: list, pool: Optional[ProcessPoolExecutor], label: str, progress: bool) -> list:
+    """Run ``fn`` over ``jobs`` (each returning a list) in ``pool`` (None: here), in order."""
     out: list = []
     with Progress(label, len(jobs), progress) as bar:
-        if workers <= 1:
-            for job in jobs:
-                out.append(fn(job))
-                bar.update()
-        else:
-            # the workers end themselves when this process dies (a killed plan leaves none behind)
-            with ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent,
-                                     initargs=(os.getpid(),)) as pool:
-                for r in pool.map(fn, jobs):
-                    out.append(r)
-                    bar.update()
+        for r in (map(fn, jobs) if pool is None else pool.map(fn, jobs)):
+            out.append(r)
+            bar.update()
     return [x for chunk in out for x in chunk]
 
 
@@ -152,18 +146,35 @@ def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool 
         cached = load_plan(cache_dir, env_id, req_id)
         if cached is not None:
             return PlanResult(cached, True, time.perf_counter() - t0, {})
-    pc = scenario.planning
-    workers = max(1, pc.workers)
+    workers = max(1, scenario.planning.workers)
     limits = limits_for(scenario.robot.model)
     wps = sample_waypoints(scenario.trajectory)
+
+    # one pool for both parallel stages (the workers build their scene once); they end
+    # themselves when this process dies (a killed plan leaves none behind)
+    with (ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent, initargs=(os.getpid(),))
+          if workers > 1 else contextlib.nullcontext()) as pool:
+        plan, timings = _plan(scenario, scene, (env_id, req_id), wps, workers, pool, limits, progress, log)
+    save_plan(plan, cache_dir)
+    wall = time.perf_counter() - t0
+    timings["total_s"] = wall
+    log(f"plan: {len(plan.order)}/{len(wps)} way-points planned, motion {plan.motion_time_s:.1f} s ({wall:.1f} s to plan)")
+    return PlanResult(plan, False, wall, timings)
+
+
+def _plan(scenario: Scenario, scene, ids: tuple[str, str], wps, workers: int, pool: Optional[ProcessPoolExecutor],
+          limits, progress: bool, log: Log) -> tuple[Plan, dict]:
+    """Stages 2 to 6 under the identifiers ``ids`` (environment, request); the plan and the
+    stages' wall times (s)."""
+    pc = scenario.planning
     n = len(wps)
-    timings = {}
+    timings: dict = {}
 
     # 2. IK candidates
     t = time.perf_counter()
     dirs = [w.direction for w in wps]
-    chunks = _chunks(dirs, workers * 8)
-    found = _map(_ik_chunk, [(scenario, c) for c in chunks], workers, "IK", progress)
+    chunks = _chunks(dirs, workers * 32)  # small chunks: the cheap unreachable ones do not unbalance the workers
+    found = _map(_ik_chunk, [(scenario, c) for c in chunks], pool, "IK", progress)
     cands = [c for c, _ in found]
     valid_counts = np.array([k for _, k in found], dtype=int)
     timings["ik_s"] = time.perf_counter() - t
@@ -189,7 +200,9 @@ def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool 
     t = time.perf_counter()
     seq = [start_q] + [q_sel[i] for i in order]
     jobs = [(seq[k], seq[k + 1], scenario.seed * 100003 + k) for k in range(len(order))]
-    first = _map(_segment_chunk, [(scenario, c) for c in _chunks(jobs, workers * 8)], workers, "paths", progress)
+    done = _map(_segment_chunk, [(scenario, c) for c in _chunks(jobs, workers * 32)], pool, "paths", progress)
+    first = [r for r, _ in done]
+    clear_at = {job[1].tobytes(): c for job, (_, c) in zip(jobs, done, strict=True)}
     pieces = chain_segments(scenario, scene, order, cands, q_sel, start_q, status, first, log)
     timings["segments_s"] = time.perf_counter() - t
 
@@ -203,17 +216,13 @@ def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool 
     clearance = np.full(n, np.nan)
     for i in final_order:
         q_all[i] = q_sel[i]
-        clearance[i] = scene.clearance(q_sel[i])
-    plan = Plan(env_id=env_id, request_id=req_id, created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        c = clear_at.get(q_sel[i].tobytes())  # measured in the workers, unless another candidate was taken
+        clearance[i] = scene.clearance(q_sel[i]) if c is None else c
+    plan = Plan(env_id=ids[0], request_id=ids[1], created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 kind=scenario.trajectory.kind, directions=np.array(dirs), pixels=np.array([w.pixel for w in wps]),
                 status=tuple(str(s) for s in status), q=q_all, order=np.array(final_order, dtype=int),
                 start_q=start_q, pieces=tuple(timed), valid_counts=valid_counts, clearance_m=clearance)
-    save_plan(plan, cache_dir)
-    wall = time.perf_counter() - t0
-    timings["total_s"] = wall
-    log(f"plan: {len(final_order)}/{n} way-points planned, motion {sum(sum(p.durations_s) for p in timed):.1f} s "
-        f"({wall:.1f} s to plan)")
-    return PlanResult(plan, False, wall, timings)
+    return plan, timings
 
 
 def chain_segments(scenario: Scenario, scene, order: Sequence[int], cands: Sequence[np.ndarray], q_sel: dict,

@@ -442,11 +442,27 @@ class PlanningScene:
         ok = self.hulls.pairs_clear(fi, li, fj, lj, pad)
         bad[r[~ok]] = True
 
-    def valid_many(self, qs) -> np.ndarray:
+    def _hot(self, skip_obstacle_links: Sequence[int]) -> tuple:
+        """The obstacle pairs to check (capsule, box, box bounds, grown bounds, squared
+        radius), without those of the links in ``skip_obstacle_links``; remembered per set."""
+        key = tuple(sorted(set(int(k) for k in skip_obstacle_links)))
+        cache = self.__dict__.setdefault("_hot_cache", {})
+        if key not in cache:
+            keep = ~np.isin(self._cap_link[self._hot_c], key)
+            cache[key] = (self._hot_c[keep], self._hot_k[keep], self._hot_lo[keep], self._hot_hi[keep],
+                          self._hot_lo_inf[keep], self._hot_hi_inf[keep], self._hot_r2[keep])
+        return cache[key]
+
+    def valid_many(self, qs, skip_obstacle_links: Sequence[int] = ()) -> np.ndarray:
         """``is_valid`` for many configurations at once: (N, 7) rad -> (N,) bool.
 
         Same rules and broad phase as ``is_valid``; the pairs the broad phase cannot clear are
-        decided by the exact numpy distances (``segment_box_dist2``, ``segment_segment_dist2``).
+        decided by the exact numpy distances (``segment_box_dist2``, ``segment_segment_dist2``)
+        and, with hulls, by ``HullNarrowPhase``. ``skip_obstacle_links``: links (8 = holder)
+        whose clearance of the lab objects and beam the caller has already decided for these
+        configurations with ``links_clear`` (the same rules); they are still checked for
+        self-collision. Used by the complete IK search, whose candidates all passed
+        ``links_clear`` for links 6, 7 and the holder.
         """
         qs = np.asarray(qs, dtype=float)
         if qs.ndim != 2 or qs.shape[1] != 7:
@@ -458,18 +474,18 @@ class PlanningScene:
         frames = self._frames(qs[idx])
         pts = frames[:, self._cap_link] @ self._cap_pts  # (N, n, 4, 3)
         a, b = pts[..., :3, 0], pts[..., :3, 1]
-        hc = self._hot_c
-        flag = ((np.minimum(a, b)[:, hc] < self._hot_hi_inf) & (np.maximum(a, b)[:, hc] > self._hot_lo_inf)).all(2)
+        hc, hk, h_lo, h_hi, h_lo_inf, h_hi_inf, h_r2 = self._hot(skip_obstacle_links)
+        flag = ((np.minimum(a, b)[:, hc] < h_hi_inf) & (np.maximum(a, b)[:, hc] > h_lo_inf)).all(2)
         ni, qi = np.nonzero(flag)
         bad = np.zeros(len(idx), dtype=bool)
         if len(ni):
             c = hc[qi]
-            d2 = segment_box_dist2(a[ni, c], b[ni, c], self._hot_lo[qi], self._hot_hi[qi])
-            hit = d2 <= self._hot_r2[qi]
+            d2 = segment_box_dist2(a[ni, c], b[ni, c], h_lo[qi], h_hi[qi])
+            hit = d2 <= h_r2[qi]
             if self.hulls is None:
                 bad[ni[hit]] = True
             else:  # the capsule cannot clear it: the link's hull decides
-                self._exact_obstacles(frames, ni[hit], c[hit], self._hot_k[qi[hit]], bad)
+                self._exact_obstacles(frames, ni[hit], c[hit], hk[qi[hit]], bad)
         d = self._self_diff @ pts[..., :3, 2]  # (N, P, 3)
         flag = np.einsum("npj,npj->np", d, d) < self._self_bound2
         flag[bad] = False
