@@ -99,8 +99,11 @@ class HolderConfig:
     gripper: str = _f("straight", "", "gripper part shape: straight, or curved (an L with a 90 deg bend)",
                       choices=("straight", "curved"))
     gripper_length_m: float = _f(0.070, "m", "straight part length (straight gripper)", 0.0, 0.5, lo_open=True)
-    curved_leg1_m: float = _f(0.070, "m", "curved gripper: leg along the flange axis", 0.0, 0.5, lo_open=True)
-    curved_leg2_m: float = _f(0.070, "m", "curved gripper: leg after the 90 deg bend", 0.0, 0.5, lo_open=True)
+    # the curved gripper's defaults: the best design of `hil reachability --gripper-search` (README)
+    curved_leg1_m: float = _f(0.150, "m", "curved gripper: leg along the flange axis", 0.0, 0.5, lo_open=True)
+    curved_leg2_m: float = _f(0.150, "m", "curved gripper: leg after the 90 deg bend", 0.0, 0.5, lo_open=True)
+    curved_bend_deg: float = _f(-135.0, "deg", "curved gripper: direction of the second leg about the flange axis, "
+                                "from the flange's x axis", -180.0, 180.0)
     gripper_diameter_m: float = _f(0.030, "m", "gripper part diameter", 0.005, 0.2)
     cylinder_height_m: float = _f(0.118, "m", "POM cylinder height", 0.01, 0.5)
     cylinder_inner_diameter_m: float = _f(0.050, "m", "POM cylinder bore", 0.005, 0.3)

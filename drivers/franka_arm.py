@@ -20,7 +20,9 @@ Units: rad, rad/s, s; frames: the robot base.
 
 from __future__ import annotations
 
+import contextlib
 import gc
+import os
 import threading
 import time
 from typing import Optional
@@ -61,6 +63,32 @@ def arm_state(s) -> ArmState:
                     control_command_success_rate=float(s.control_command_success_rate))
 
 
+def _sched() -> tuple[int, int]:
+    """The calling thread's scheduling policy and priority."""
+    return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+
+def _set_sched(sched: tuple[int, int]) -> None:
+    if _sched() != sched:
+        os.sched_setscheduler(0, sched[0], os.sched_param(sched[1]))
+
+
+@contextlib.contextmanager
+def _scheduling(during: tuple[int, int]):
+    """Run the block in the scheduling class ``during`` (policy, priority), then put the
+    calling thread back in its own. A class the process may not take is skipped (the
+    control loop then runs at normal priority, as libfranka does with kIgnore)."""
+    before = _sched()
+    try:
+        _set_sched(during)
+    except PermissionError:
+        pass
+    try:
+        yield
+    finally:
+        _set_sched(before)
+
+
 class FrankaArmDriver(ArmDriver):
     """pylibfranka's ``Robot`` behind the ArmDriver interface.
 
@@ -79,8 +107,18 @@ class FrankaArmDriver(ArmDriver):
         self._errors = franka_errors(franka)
         cfg = scenario.driver
         rt = {"enforce": franka.RealtimeConfig.kEnforce, "ignore": franka.RealtimeConfig.kIgnore}[cfg.realtime]
+        own = _sched()
         try:
-            self.robot = franka.Robot(cfg.host, rt)
+            # libfranka raises this thread to SCHED_FIFO 99 here when the process may (also with
+            # kIgnore; as root it may). That class is kept for the control loops only
+            # (``execute``); a thread left in it would run the rest of the application in real
+            # time, and every process started afterwards (planning and calibration workers, an
+            # emulator) would inherit it and could starve the machine.
+            try:
+                self.robot = franka.Robot(cfg.host, rt)
+            finally:
+                self._control_sched = _sched()
+                _set_sched(own)
         except franka.NetworkException as exc:
             raise CommunicationLost(f"cannot connect to the controller box at {cfg.host}: {exc}") from exc
         except franka.RealtimeException as exc:
@@ -141,6 +179,11 @@ class FrankaArmDriver(ArmDriver):
 
     def execute(self, trajectory: JointTrajectory,
                 stop_condition: Optional[StopCondition] = None) -> MotionResult:
+        # the control loop in the class libfranka chose at construction, and only it
+        with _scheduling(self._control_sched):
+            return self._execute(trajectory, stop_condition)
+
+    def _execute(self, trajectory: JointTrajectory, stop_condition: Optional[StopCondition]) -> MotionResult:
         f = self._franka
         pos = np.asarray(trajectory.positions, dtype=float)
         self._stop.clear()

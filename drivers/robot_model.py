@@ -149,14 +149,15 @@ def holder_frames(holder: "HolderConfig", sample: "SampleConfig") -> dict[str, n
     ``cylinder``: bottom centre of the POM cylinder, z along the cylinder axis (towards
     the open top); ``sample_centre``: centre of the sample box on the mounting plate, axes
     as ``cylinder`` (this point is put at the isocentre); ``bend``: the curved gripper's
-    bend (equal to ``cylinder`` for the straight one).
+    bend (equal to ``cylinder`` for the straight one), its x axis along the second leg: the
+    flange's x turned by ``curved_bend_deg`` about the flange axis.
     """
     if holder.gripper == "straight":
         bend = transform((0.0, 0.0, holder.gripper_length_m))
         cyl = bend.copy()
     else:
-        bend = transform((0.0, 0.0, holder.curved_leg1_m))
-        cyl = transform((holder.curved_leg2_m, 0.0, holder.curved_leg1_m), (0.0, math.pi / 2, 0.0))
+        bend = transform((0.0, 0.0, holder.curved_leg1_m), (0.0, 0.0, math.radians(holder.curved_bend_deg)))
+        cyl = bend @ transform((holder.curved_leg2_m, 0.0, 0.0), (0.0, math.pi / 2, 0.0))
     centre = cyl @ transform((0.0, 0.0, sample.plate_height_m + sample.size_m[2] / 2))
     return {"bend": bend, "cylinder": cyl, "sample_centre": centre}
 
@@ -214,7 +215,8 @@ def holder_capsules(holder: "HolderConfig", sample: "SampleConfig"):
         caps.append(((0.0, 0.0, 0.0), (0.0, 0.0, holder.gripper_length_m), rg))
     else:
         caps.append(((0.0, 0.0, 0.0), (0.0, 0.0, holder.curved_leg1_m), rg))
-        caps.append(((0.0, 0.0, holder.curved_leg1_m), (holder.curved_leg2_m, 0.0, holder.curved_leg1_m), rg))
+        end = fr["bend"] @ np.array([holder.curved_leg2_m, 0.0, 0.0, 1.0])
+        caps.append(((0.0, 0.0, holder.curved_leg1_m), tuple(float(v) for v in end[:3]), rg))
     ro = holder.cylinder_outer_diameter_m / 2
     cyl = fr["cylinder"]
     h = holder.cylinder_height_m

@@ -93,6 +93,13 @@ def _parser() -> argparse.ArgumentParser:
     rb.add_argument("--paddings", default=None, metavar="MM[,MM...]",
                     help="instead of the table: the padding sweep, e.g. 0,5,10,20 (planner padding in mm against "
                          "the box's own reflexes, the four gripper x trajectory cases, executed without faults)")
+    rb.add_argument("--gripper-search", action="store_true",
+                    help="instead of the table: the curved gripper's design search (legs and bend direction by "
+                         "coverage; gripper-search.txt, gripper-grid.csv/.png, gripper-plans.csv)")
+    rb.add_argument("--legs-mm", default=None, metavar="MM[,MM...]",
+                    help="with --gripper-search: the leg lengths tried for both legs (default 50,75,100,125,150)")
+    rb.add_argument("--bends-deg", default=None, metavar="DEG[,DEG...]",
+                    help="with --gripper-search: the bend directions tried (default every 45 deg)")
     scenario_args(sub.add_parser("demo", help="the timed multi-segment demo motion"))
     em = sub.add_parser("emulator", help="serve the emulated controller box over FCI (for driver.arm = 'franka')")
     scenario_args(em, gui=False)
@@ -330,6 +337,22 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _number_list(flag: str, text: "str | None", scale: float, lo: float, hi: float, unit: str,
+                 example: str) -> tuple[float, ...]:
+    """Numbers in ``unit`` separated by commas, each in [lo, hi], times ``scale``; () when the
+    flag was not given."""
+    if text is None:
+        return ()
+    words = {"mm": "millimetres", "deg": "degrees"}.get(unit, unit)
+    try:
+        vals = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise UsageError(f"{flag} {text!r}: expected {words} separated by commas, e.g. {example}") from None
+    if not vals or any(not lo <= v <= hi for v in vals):
+        raise UsageError(f"{flag} {text!r}: each value must be in [{lo:g}, {hi:g}] {unit}")
+    return tuple(v * scale for v in vals)
+
+
 def _cmd_reachability(args: argparse.Namespace) -> int:
     from hil.reachability import sweep
 
@@ -345,17 +368,20 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
         print(text)
         print(f"wrote {args.out}/unreachable.csv, unreachable.txt")
         return 0
+    if args.gripper_search:
+        from hil import gripper_search as gs
+
+        legs = _number_list("--legs-mm", args.legs_mm, 1e-3, 50.0, 500.0, "mm", "50,100,150") or gs.LEGS_M
+        bends = _number_list("--bends-deg", args.bends_deg, 1.0, -180.0, 180.0, "deg", "0,90,180") or gs.BENDS_DEG
+        print(gs.gripper_search(scenario, args.out, legs, bends))
+        print(f"wrote {args.out}/gripper-search.txt, gripper-grid.csv, gripper-grid.png, gripper-plans.csv")
+        return 0
+    if (args.legs_mm or args.bends_deg) is not None:
+        raise UsageError("--legs-mm and --bends-deg go with --gripper-search")
     if args.paddings is not None:
         from hil.reachability import padding_sweep, padding_table
 
-        try:
-            paddings = tuple(float(x) / 1000.0 for x in args.paddings.split(",") if x.strip())
-        except ValueError:
-            raise UsageError(f"--paddings {args.paddings!r}: expected millimetres separated by commas, "
-                             f"e.g. 0,5,10,20") from None
-        bad = [p for p in paddings if not 0.0 <= p <= 0.2]
-        if not paddings or bad:
-            raise UsageError(f"--paddings {args.paddings!r}: each padding must be in [0, 200] mm")
+        paddings = _number_list("--paddings", args.paddings, 1e-3, 0.0, 200.0, "mm", "0,5,10,20")
         rows = padding_sweep(scenario, args.out, paddings)
         print(padding_table(rows))
         print(f"wrote {args.out}/padding.csv, padding.txt, padding.png")

@@ -102,6 +102,13 @@ def _ik_chunk(args) -> list[tuple[np.ndarray, int]]:
     return out
 
 
+def ik_for_directions(scenario: Scenario, directions) -> list[tuple[np.ndarray, int]]:
+    """The planner's IK stage for view ``directions`` (N, 3) (sample frame), in this process:
+    per direction (candidates (K, 7) rad, number of valid configurations found); no
+    candidates means no valid configuration at the search's resolution."""
+    return _ik_chunk((scenario, [np.asarray(d, dtype=float) for d in directions]))
+
+
 def _segment_chunk(args) -> list:
     """Per job (q0, q1, seed): ((waypoints, method) or None, the clearance of q1 in m)."""
     from hil.segments import plan_segment

@@ -1,12 +1,26 @@
 """Fixtures shared by several test files: the pybullet lab (test_lab.py,
-test_link_geometry.py; a file may define its own ``lab`` instead)."""
+test_link_geometry.py; a file may define its own ``lab`` instead), and every test ends with
+pytest's thread in the normal scheduling class.
+
+The tests' own pylibfranka clients (``pylibfranka.Robot``) raise the thread that builds them to
+SCHED_FIFO 99 when the process may (as root it may). Left there, every later test and every
+process it starts (emulators, planning and calibration workers) would run in real time and
+could starve the 2-core machine; ``drivers.franka_arm`` restores the class itself, the raw
+clients of the emulator tests do not."""
 
 from __future__ import annotations
 
 import pytest
 
 from drivers.config import Scenario
+from hil.workers import normal_scheduling
 from sim.lab import Lab
+
+
+@pytest.fixture(autouse=True)
+def _normal_scheduling_after_the_test():
+    yield
+    normal_scheduling()
 
 
 @pytest.fixture(scope="module")

@@ -158,7 +158,9 @@ def test_holder_capsules_bound_the_holder_primitives(gripper):
     # the gripper: a cylinder of the gripper's diameter on the flange axis (straight), or two legs
     rg = h.gripper_diameter_m / 2
     legs = ([((0, 0, 0), (0, 0, h.gripper_length_m))] if gripper == "straight" else
-            [((0, 0, 0), (0, 0, h.curved_leg1_m)), ((0, 0, h.curved_leg1_m), (h.curved_leg2_m, 0, h.curved_leg1_m))])
+            [((0, 0, 0), (0, 0, h.curved_leg1_m)),
+             ((0, 0, h.curved_leg1_m), (h.curved_leg2_m * math.cos(math.radians(h.curved_bend_deg)),
+                                        h.curved_leg2_m * math.sin(math.radians(h.curved_bend_deg)), h.curved_leg1_m))])
     for (a, b), cap in zip(legs, caps, strict=False):
         assert cap.radius == rg
         axis = np.subtract(b, a) / np.linalg.norm(np.subtract(b, a))

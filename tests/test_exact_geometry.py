@@ -142,11 +142,14 @@ def test_the_coarse_vertices_bound_the_link():
         assert len(cv) < sum(len(h.vertices) for h in hulls_of(link)) or len(cv) < 250
 
 
-@pytest.mark.parametrize("gripper", ["straight", "curved"])
-def test_holder_primitives_are_the_labs_and_inside_the_capsules(gripper):
+@pytest.mark.parametrize("holder", [{"gripper": "straight"}, {"gripper": "curved"},
+                                    {"gripper": "curved", "curved_leg1_m": 0.12, "curved_leg2_m": 0.05,
+                                     "curved_bend_deg": 120.0}])
+def test_holder_primitives_are_the_labs_and_inside_the_capsules(holder):
     from sim.lab import _holder_parts
 
-    sc = scenario_from_dict({"holder": {"gripper": gripper}})
+    gripper = holder["gripper"]
+    sc = scenario_from_dict({"holder": holder})
     prims = holder_primitives(sc.holder, sc.sample)
     lab = {p.name: p for p in _holder_parts(sc.holder, sc.sample)}
     names = ["holder_gripper"] if gripper == "straight" else ["holder_gripper_leg1", "holder_gripper_leg2"]

@@ -8,6 +8,7 @@ Each server is ``python -m sim.fci_server`` on its own random loopback address
 from __future__ import annotations
 
 import gc
+import os
 import re
 import threading
 from pathlib import Path
@@ -55,38 +56,6 @@ def move(arm, sign: float = 1.0, speed: float = 0.5):
     return time_path(np.array([q0, q0 + sign * STEP]), LIM, speed)
 
 
-def test_driver_reads_state_and_executes_a_timed_motion(arm):
-    st = arm.read_state()
-    assert st.robot_mode.name == "IDLE" and not st.current_errors
-    assert np.allclose(st.q, home_rad(scenario("x")), atol=0.05)
-    traj = move(arm)
-    res = arm.execute(traj)
-    assert res.completed and res.stop_reason is None
-    assert abs(res.cycles - len(traj.positions)) <= 2
-    end = arm.read_state()
-    assert np.abs(end.q - traj.positions[-1]).max() < 1e-5  # float32 on the wire
-    assert np.abs(end.dq).max() < 1e-6 and end.robot_mode.name == "IDLE"
-    assert arm.execute(move(arm, -1.0)).completed
-
-
-def test_injected_reflex_arrives_as_motion_aborted_then_recovery(arm, server):
-    reply = server.side({"kind": "reflex", "reflex": "cartesian_reflex", "motion": "next", "after_s": 0.1})
-    assert reply["ok"], reply
-    with pytest.raises(MotionAborted) as exc:
-        arm.execute(move(arm))
-    assert "cartesian_reflex" in exc.value.errors.names
-    assert "reflex" in str(exc.value).lower()
-    st = arm.read_state()
-    assert st.robot_mode.name == "REFLEX" and "cartesian_reflex" in st.last_motion_errors.names
-    with pytest.raises(CommandRejected):  # no motion starts in Reflex mode
-        arm.execute(time_path(np.array([st.q, st.q + 0.01]), LIM, 0.5))
-    arm.automatic_error_recovery()
-    st = arm.read_state()
-    assert st.robot_mode.name == "IDLE" and not st.current_errors
-    q0 = st.q
-    assert arm.execute(time_path(np.array([q0, home_rad(scenario("x"))]), LIM, 0.5)).completed
-
-
 def tolerating_stalls(arm, motion, tries: int = 3):
     """Run ``motion()`` (one or more motions from the arm's present pose) and return its result.
 
@@ -105,6 +74,76 @@ def tolerating_stalls(arm, motion, tries: int = 3):
             arm.automatic_error_recovery()
             assert arm.read_state().robot_mode.name == "IDLE"
     raise AssertionError("unreachable")
+
+
+def test_driver_reads_state_and_executes_a_timed_motion(arm):
+    st = arm.read_state()
+    assert st.robot_mode.name == "IDLE" and not st.current_errors
+    assert np.allclose(st.q, home_rad(scenario("x")), atol=0.05)
+    traj = move(arm)
+    res = arm.execute(traj)
+    assert res.completed and res.stop_reason is None
+    assert abs(res.cycles - len(traj.positions)) <= 2
+    end = arm.read_state()
+    assert np.abs(end.q - traj.positions[-1]).max() < 1e-5  # float32 on the wire
+    assert np.abs(end.dq).max() < 1e-6 and end.robot_mode.name == "IDLE"
+    assert arm.execute(move(arm, -1.0)).completed
+
+
+def test_the_control_loops_real_time_class_ends_with_the_motion(arm):
+    """libfranka raises the thread that builds its Robot to SCHED_FIFO 99 when the process may
+    (here: root). The driver keeps that class for the control loop only: after building the
+    Robot (the fixture, in this thread) and after each motion the thread is in its own class,
+    so nothing started later inherits real time."""
+    before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+    assert before == (os.SCHED_OTHER, 0)  # pytest's own class, kept through the Robot's construction
+    during = []
+
+    def look(st):
+        during.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+        return None
+
+    res = tolerating_stalls(arm, lambda: arm.execute(move(arm), look))
+    assert res.completed and during
+    if os.geteuid() == 0:  # allowed to: libfranka did raise it (what the restore is for)
+        assert during[0] == (os.SCHED_FIFO, 99), during[0]
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+    assert tolerating_stalls(arm, lambda: arm.execute(move(arm, -1.0))).completed
+
+
+def test_pool_workers_leave_an_inherited_real_time_class():
+    from concurrent.futures import ProcessPoolExecutor
+
+    from hil.workers import exit_with_parent
+
+    if os.geteuid() != 0:
+        pytest.skip("setting SCHED_FIFO needs root or CAP_SYS_NICE")
+    before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    try:
+        with ProcessPoolExecutor(1, initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
+            policy = pool.submit(os.sched_getscheduler, 0).result(timeout=60)
+    finally:
+        os.sched_setscheduler(0, *before)
+    assert policy == os.SCHED_OTHER
+
+
+def test_injected_reflex_arrives_as_motion_aborted_then_recovery(arm, server):
+    reply = server.side({"kind": "reflex", "reflex": "cartesian_reflex", "motion": "next", "after_s": 0.1})
+    assert reply["ok"], reply
+    with pytest.raises(MotionAborted) as exc:
+        arm.execute(move(arm))
+    assert "cartesian_reflex" in exc.value.errors.names
+    assert "reflex" in str(exc.value).lower()
+    st = arm.read_state()
+    assert st.robot_mode.name == "REFLEX" and "cartesian_reflex" in st.last_motion_errors.names
+    with pytest.raises(CommandRejected):  # no motion starts in Reflex mode
+        arm.execute(time_path(np.array([st.q, st.q + 0.01]), LIM, 0.5))
+    arm.automatic_error_recovery()
+    st = arm.read_state()
+    assert st.robot_mode.name == "IDLE" and not st.current_errors
+    q0 = st.q
+    assert arm.execute(time_path(np.array([q0, home_rad(scenario("x"))]), LIM, 0.5)).completed
 
 
 def test_stop_condition_and_stop_from_another_thread_brake_to_rest(arm):

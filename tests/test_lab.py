@@ -140,10 +140,11 @@ def test_curved_gripper(lab):
         radial = np.linalg.norm(off - axial * axis)
         assert axial == pytest.approx(h.curved_leg1_m, abs=1e-6)
         # off the flange axis by leg2 plus the sample's height in the tube, which
-        # continues in the direction of leg2 (holder_frames: cylinder z = flange x)
+        # continues in the direction of leg2 (holder_frames: cylinder z = leg 2)
         assert radial == pytest.approx(h.curved_leg2_m + smp.plate_height_m + smp.size_m[2] / 2, abs=1e-6)
         assert radial > h.curved_leg2_m
-        assert off @ flange[:3, 0] == pytest.approx(radial, abs=1e-6)
+        bend = math.radians(h.curved_bend_deg)  # leg 2's direction about the flange axis
+        assert off @ (math.cos(bend) * flange[:3, 0] + math.sin(bend) * flange[:3, 1]) == pytest.approx(radial, abs=1e-6)
         assert curved.arm_contacts(q) == []
 
 
