@@ -51,15 +51,19 @@ SEARCH_CIRCLE_COUNT = 90
 TOP = 3
 
 
+def _case(base: Scenario, holder, kind: str, name: str) -> Scenario:
+    """``base`` with this holder and trajectory ``kind``, no injected faults, no images."""
+    return dataclasses.replace(base, name=f"{base.name}-{name}-{kind}", faults=(), holder=holder,
+                               trajectory=dataclasses.replace(base.trajectory, kind=kind),
+                               detector=dataclasses.replace(base.detector, backend="none"))
+
+
 def design_scenario(base: Scenario, leg1_m: float, leg2_m: float, bend_deg: float, kind: str) -> Scenario:
     """``base`` with the curved gripper of these legs (m) and bend (deg), trajectory ``kind``,
     no injected faults, no images."""
-    return dataclasses.replace(
-        base, name=f"{base.name}-curved-{leg1_m * 1000:g}-{leg2_m * 1000:g}-{bend_deg:g}deg-{kind}", faults=(),
-        holder=dataclasses.replace(base.holder, gripper="curved", curved_leg1_m=leg1_m, curved_leg2_m=leg2_m,
-                                   curved_bend_deg=bend_deg),
-        trajectory=dataclasses.replace(base.trajectory, kind=kind),
-        detector=dataclasses.replace(base.detector, backend="none"))
+    holder = dataclasses.replace(base.holder, gripper="curved", curved_leg1_m=leg1_m, curved_leg2_m=leg2_m,
+                                 curved_bend_deg=bend_deg)
+    return _case(base, holder, kind, f"curved-{leg1_m * 1000:g}-{leg2_m * 1000:g}-{bend_deg:g}deg")
 
 
 def search_directions(base: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -120,9 +124,7 @@ def full_plans(base: Scenario, designs: Sequence[tuple[float, float, float]], pr
 
     cases: list[tuple[str, Scenario, Scenario]] = []
     straight = dataclasses.replace(base.holder, gripper="straight")
-    cases.append(("straight", *(dataclasses.replace(design_scenario(base, 0.07, 0.07, 0.0, k), holder=straight,
-                                                    name=f"{base.name}-straight-{k}")
-                                for k in ("spherical", "circular"))))
+    cases.append(("straight", *(_case(base, straight, k, "straight") for k in ("spherical", "circular"))))
     for leg1, leg2, bend in designs:
         cases.append((f"curved {leg1 * 1000:g}/{leg2 * 1000:g} mm, bend {bend:g} deg",
                       *(design_scenario(base, leg1, leg2, bend, k) for k in ("spherical", "circular"))))
@@ -156,7 +158,8 @@ def plans_table(rows: list[dict]) -> str:
     """Stage 2 as a markdown table."""
     lines = ["| gripper | sphere planned | circle planned | motion sphere / circle (s) |", "|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['design']} | {r['sphere']} / {r['sphere_of']} ({100 * r['sphere'] / r['sphere_of']:.1f} %) | "
+        lines.append(f"| {r['design']} | {r['sphere']} / {r['sphere_of']} "
+                     f"({100 * r['sphere'] / r['sphere_of']:.1f} %) | "
                      f"{r['circle']} / {r['circle_of']} ({100 * r['circle'] / r['circle_of']:.1f} %) | "
                      f"{r['sphere_motion_s']:.0f} / {r['circle_motion_s']:.0f} |")
     return "\n".join(lines)

@@ -165,7 +165,8 @@ def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool 
     save_plan(plan, cache_dir)
     wall = time.perf_counter() - t0
     timings["total_s"] = wall
-    log(f"plan: {len(plan.order)}/{len(wps)} way-points planned, motion {plan.motion_time_s:.1f} s ({wall:.1f} s to plan)")
+    log(f"plan: {len(plan.order)}/{len(wps)} way-points planned, motion {plan.motion_time_s:.1f} s "
+        f"({wall:.1f} s to plan)")
     return PlanResult(plan, False, wall, timings)
 
 

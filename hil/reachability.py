@@ -48,10 +48,11 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
     from hil.acquisition import Acquisition, write_scenario
     from hil.journal import read_journal
     from hil.projections import imaging
+    from drivers.errors import ArmError
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows, lines = [], []
+    rows, lines, stopped = [], [], []
     for k, (gripper, trajectory, variant, paper) in enumerate(CASES):
         sc = case_scenario(base, gripper, trajectory, variant)
         print(f"[{k + 1}/{len(CASES)}] {gripper} gripper, {trajectory}, scene {variant}", flush=True)
@@ -65,9 +66,13 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
         # the theoretical variants plan without obstacles the lab still has: plan only
         if execute and variant == "full":
             log = lambda s: print("  " + s)  # noqa: E731
-            with make_arm(sc) as arm, imaging(sc, arm, run_dir, log) as (detector, pool):
-                Acquisition(sc, plan, arm, run_dir, log=log, progress=progress, detector=detector,
-                            pool=pool).run()
+            try:
+                with make_arm(sc) as arm, imaging(sc, arm, run_dir, log) as (detector, pool):
+                    Acquisition(sc, plan, arm, run_dir, log=log, progress=progress, detector=detector,
+                                pool=pool).run()
+            except ArmError as e:  # the run stopped (fail closed): what it did is journaled, the table goes on
+                stopped.append(f"{gripper} {trajectory}: {e}")
+                print(f"  run stopped: {e}", flush=True)
             records = read_journal(run_dir / "journal.jsonl")
             outcomes = waypoint_outcomes(plan, records)
             calibrated = calibrated_count(records)
@@ -86,6 +91,9 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
     if execute:
         head, rule = head + " executed / planned | calibrated / executed |", rule + "---|---|"
     text = head + "\n" + rule + "\n" + "\n".join(lines)
+    if stopped:
+        text += "\n\nRuns that stopped early (the rest of their way-points not executed):\n" + "\n".join(
+            f"- {s}" for s in stopped)
     (out_dir / "table.txt").write_text(text + "\n\n" + reachability_table(rows) + "\n")
     return text
 

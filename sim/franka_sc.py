@@ -42,7 +42,7 @@ least two links apart in the chain, except link 1 against link 3:
   configurations, which is why the planner cannot check them, while the issue measured the
   meshes about 20 mm apart) and
   the holder / link 6 (only joint 7 lies between them: 73.5 mm for the straight holder at
-  every configuration, at least 73.2 mm for the curved one). Pairs whose volumes cannot come
+  every configuration, at least 73.2 mm for the old 70 / 70 mm curved one). Pairs whose volumes cannot come
   near inside the limits (link 0 / link 2, 2 / 4, 4 / 6, ...) cost one exact check when a
   motion starts and then hardly any: the conservative advancement of ``sim.self_collision``
   skips them. (Minima over 20000 random configurations refined by local search, bare

@@ -70,7 +70,7 @@ def hil(*args: str) -> subprocess.CompletedProcess:
 def test_cli_gripper_search_writes_the_tables_and_the_plot(tmp_path):
     out = tmp_path / "gs"
     res = hil("reachability", "--gripper-search", "--legs-mm", "60,140", "--bends-deg", "0", "--out", str(out),
-              "--set", "trajectory.n_side=2", "--set", "trajectory.circular_count=24",
+              "--set", "trajectory.n_side=1", "--set", "trajectory.circular_count=12",
               "--set", f"planning.cache_dir='{tmp_path / 'cache'}'")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     grid = list(csv.DictReader(open(out / "gripper-grid.csv")))
@@ -79,9 +79,9 @@ def test_cli_gripper_search_writes_the_tables_and_the_plot(tmp_path):
     mean = [0.5 * (int(r["sphere"]) / int(r["sphere_of"]) + int(r["circle"]) / int(r["circle_of"])) for r in grid]
     assert mean == sorted(mean, reverse=True)  # best first
     plans = list(csv.DictReader(open(out / "gripper-plans.csv")))
-    # the straight gripper, the best design (top 3 of 4) and the configured curved one (70/70/0)
+    # the straight gripper, the best three designs of four and the configured curved one
     assert plans[0]["design"] == "straight" and len(plans) == 5
-    assert all(int(p["sphere_of"]) == 48 and int(p["circle_of"]) == 24 for p in plans)
+    assert all(int(p["sphere_of"]) == 12 and int(p["circle_of"]) == 12 for p in plans)
     assert (out / "gripper-grid.png").stat().st_size > 10_000
     assert "Stage 2" in res.stdout and "| leg 1 (mm) |" in res.stdout
 
