@@ -97,9 +97,8 @@ def grid_search(base: Scenario, legs_m: Sequence[float] = LEGS_M, bends_deg: Seq
     """Stage 1 over every (leg1, leg2, bend) of the grid, in ``planning.workers`` processes;
     rows sorted best first (mean of the sphere and circle fractions, then the sphere)."""
     sphere, circle = search_directions(base)
-    jobs = [(base, a, b, c, sphere, circle) for a in legs_m for b in legs_m for c in bends_deg]
-    single = dataclasses.replace(base, planning=dataclasses.replace(base.planning, workers=1))
-    jobs = [(single,) + j[1:] for j in jobs]  # each design's IK runs in one process
+    single = dataclasses.replace(base, planning=dataclasses.replace(base.planning, workers=1))  # one process each
+    jobs = [(single, a, b, c, sphere, circle) for a in legs_m for b in legs_m for c in bends_deg]
     rows = []
     with Progress("gripper designs", len(jobs), progress) as bar:
         workers = max(1, base.planning.workers)
