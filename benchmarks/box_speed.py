@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drivers.config import load_scenario  # noqa: E402
 from drivers.robot_model import home_rad, limits_for  # noqa: E402
-from hil.timing import time_segment  # noqa: E402
+from hil.planning.timing import time_segment  # noqa: E402
 from sim.box import ControllerBox  # noqa: E402
 from sim.lab import Lab  # noqa: E402
 

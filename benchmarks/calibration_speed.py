@@ -1,10 +1,10 @@
-"""Per-image helix calibration time (hil.calibration) at 720 x 720 binned pixels, one core.
+"""Per-image helix calibration time (hil.imaging.calibration) at 720 x 720 binned pixels, one core.
 
 A seeded random subset of ``--images`` planned way-points of the scenario's acquisition
 (default: the spherical N_side = 10 plan, made once and then read from the plan cache) is
 imaged ONCE by the simulated detector (sim.sim_detector: the phantom at the arm's TRUE
 pose from sim.arm_accuracy, Poisson noise, flat-field gain), each image paired with the pose
-the joint sensors report (hil.ik forward kinematics). Then, pinned to one core (one CPU,
+the joint sensors report (hil.planning.ik forward kinematics). Then, pinned to one core (one CPU,
 one OpenCV / BLAS thread), every image is calibrated ``--runs`` times over
 (``HelixCalibrator.calibrate``), one warm-up calibration first, not counted.
 
@@ -47,11 +47,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from machine import describe  # noqa: E402  (benchmarks/machine.py)
 from drivers.config import load_scenario  # noqa: E402
-from hil.calibration import (HelixCalibrator, failure_kind, pose_error, reprojection_error_px,  # noqa: E402
+from hil.imaging.calibration import (HelixCalibrator, failure_kind, pose_error, reprojection_error_px,  # noqa: E402
                              sample_volume_points)
-from hil.ik import ArmKinematics  # noqa: E402
-from hil.planner import plan_acquisition  # noqa: E402
-from hil.progress import Progress  # noqa: E402
+from hil.planning.ik import ArmKinematics  # noqa: E402
+from hil.planning.planner import plan_acquisition  # noqa: E402
+from hil.common.progress import Progress  # noqa: E402
 from sim.arm_accuracy import ArmErrorModel  # noqa: E402
 from sim.sim_detector import SimDetector  # noqa: E402
 

@@ -5,7 +5,7 @@ Each of ``--runs`` runs starts a fresh emulator (``python -m sim.fci_server``, s
 always connects to TCP port 1337) and drives one ``--duration`` s joint motion through the
 pylibfranka arm driver (``drivers.franka_arm.FrankaArmDriver``, realtime = "ignore"): a
 seeded random path from home through way-points within +-``--spread`` rad of home on every
-joint, each straight piece timed rest to rest by Ruckig (``hil.timing.time_path``) at the
+joint, each straight piece timed rest to rest by Ruckig (``hil.planning.timing.time_path``) at the
 scenario's speed factor, until the motion lasts ``--duration`` s. Before the runs the path
 is streamed once through the in-process box with the lab (``sim.box.ControllerBox``, every
 check on, no timing): it must finish there, so any reflex over FCI comes from timing, and
@@ -70,7 +70,7 @@ from machine import describe  # noqa: E402  (benchmarks/machine.py)
 from drivers.config import load_scenario  # noqa: E402
 from drivers.errors import MotionAborted  # noqa: E402
 from drivers.robot_model import home_rad, limits_for  # noqa: E402
-from hil.timing import time_path, time_segment  # noqa: E402
+from hil.planning.timing import time_path, time_segment  # noqa: E402
 
 READY = re.compile(r"listening on ([\d.]+):1337 .*fault injection on udp ([\d.]+):(\d+)")
 ANSWERS = re.compile(r"client answered in median ([\d.]+) ms, p99 ([\d.]+) ms, max ([\d.]+) ms")

@@ -1,8 +1,8 @@
-"""Speed of the closed-form IK with q7 given (hil.analytic_ik), on one core.
+"""Speed of the closed-form IK with q7 given (hil.planning.analytic_ik), on one core.
 
 Targets: the 1200 HEALPix way-points of the scenario (configs/default.toml: N_side = 10,
 straight gripper) as flange poses in the robot base frame, the sample centre at the
-isocentre, roll 0 (``hil.sampling.lab_from_sample_rotation``); and, for comparison, the
+isocentre, roll 0 (``hil.planning.sampling.lab_from_sample_rotation``); and, for comparison, the
 flange poses of 1200 random configurations within the official limits (all reachable).
 Each case is solved for every pose x every q7 value x all ``BRANCHES`` (8) branches in one
 ``ik_flange`` call, the forward-kinematics check of every branch included, and timed
@@ -43,8 +43,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from machine import describe  # noqa: E402  (benchmarks/machine.py)
 from drivers.config import load_scenario  # noqa: E402
 from drivers.robot_model import base_transform, forward_kinematics, holder_frames, limits_for  # noqa: E402
-from hil import analytic_ik  # noqa: E402
-from hil.sampling import lab_from_sample_rotation, sample_waypoints  # noqa: E402
+from hil.planning import analytic_ik  # noqa: E402
+from hil.planning.sampling import lab_from_sample_rotation, sample_waypoints  # noqa: E402
 
 
 def waypoint_flange_poses(config: str) -> np.ndarray:

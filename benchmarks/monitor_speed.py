@@ -5,7 +5,7 @@ the arm at home (the Panda meshes, as the sim camera draws them), at 212 x 120 a
 noise and dropout of the cameras section. Then ``--updates`` monitor updates run per case,
 the arm state moving along a timed trajectory (J1 and J4 swinging about home at the
 scenario's speed factor), with the look-ahead over ``monitor.horizon_s`` every 10 ms as
-hil.guard passes it, and the frames re-stamped each update as if just taken.
+hil.execution.guard passes it, and the frames re-stamped each update as if just taken.
 
 Cases:
 
@@ -54,7 +54,7 @@ from drivers.config import Scenario  # noqa: E402
 from drivers.sim_depth_camera import render_true_depth  # noqa: E402
 from drivers.depth_camera import DepthFrame, Intrinsics, camera_pose_look_at  # noqa: E402
 from drivers.robot_model import capsule_frame, home_rad, limits_for  # noqa: E402
-from hil.timing import time_segment  # noqa: E402
+from hil.planning.timing import time_segment  # noqa: E402
 from safety.monitor import STAGES, CollisionMonitor  # noqa: E402
 from safety.self_filter import HOLDER_LINK  # noqa: E402
 from sim.lab import Lab  # noqa: E402
@@ -148,8 +148,8 @@ def measured_stop_latency(runs: int = 5) -> list[float]:
     from drivers.config import FaultConfig, scenario_from_dict
     from drivers.factory import make_cameras
     from drivers.sim_arm import SimArmDriver
-    from hil.guard import MonitorGuard
-    from hil.timing import time_segment
+    from hil.execution.guard import MonitorGuard
+    from hil.planning.timing import time_segment
 
     out = []
     for k in range(runs):

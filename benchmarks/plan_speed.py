@@ -25,7 +25,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drivers.config import load_scenario  # noqa: E402
-from hil.planner import plan_acquisition  # noqa: E402
+from hil.planning.planner import plan_acquisition  # noqa: E402
 
 
 def main() -> int:

@@ -51,7 +51,7 @@ sys.path.insert(0, str(ROOT))
 from machine import describe  # noqa: E402  (benchmarks/machine.py)
 from drivers.config import Scenario  # noqa: E402
 from drivers.detector import ConeBeamGeometry  # noqa: E402
-from hil.geometry_export import MM_PER_M, view_vectors, write_rtk_geometry  # noqa: E402
+from hil.imaging.geometry_export import MM_PER_M, view_vectors, write_rtk_geometry  # noqa: E402
 from hil import reconstruction as rec  # noqa: E402
 
 #: Shepp-Logan scale (mm) and density scale (1/mm per phantom unit).
@@ -89,7 +89,7 @@ def synthetic_stack(views, photons: float, seed: int, work: Path) -> rec.Stack:
     empty, keep = rec._projection_image(np.zeros((len(views), views[0].rows, views[0].cols), np.float32), views[0])
     sl = rtk.SheppLoganPhantomFilter[image_type, image_type].New()
     sl.SetInput(empty)
-    sl.SetGeometry(rec._rtk_read(xml))
+    sl.SetGeometry(rec.read_rtk_xml(xml))
     sl.SetPhantomScale(PHANTOM_MM)
     sl.Update()
     truth = MU_PER_UNIT * rtk_rows(itk.array_from_image(sl.GetOutput()))

@@ -25,14 +25,15 @@ from typing import Any, Optional
 # the schema (drivers.config_schema), re-exported: the rest of the project imports it from here
 from drivers.config_schema import (
     ARM_DRIVERS, BoxConfig, CalibrationConfig, CamerasConfig, ConfigError, DemoConfig, DetectorConfig,
-    DriverConfig, EmulatorConfig, FaultConfig, HolderConfig, LabConfig, MonitorConfig, PlanningConfig,
+    DriverConfig, EmulatorConfig, FaultConfig, HolderConfig, LabConfig, MonitorConfig, Payload, PlanningConfig,
     ReconstructionConfig, RobotConfig, RunConfig, SampleConfig, Scenario, SimConfig, TrajectoryConfig,
     _arm_driver_problem, _reflex_problem)
+from drivers.robot_model import ARM_REACH_M, holder_frames, limits_for
 
 __all__ = [
     "ARM_DRIVERS", "BoxConfig", "CalibrationConfig", "CamerasConfig", "ConfigError", "DemoConfig",
     "DetectorConfig", "DriverConfig", "EmulatorConfig", "FaultConfig", "HolderConfig", "LabConfig",
-    "MonitorConfig", "PlanningConfig", "ReconstructionConfig", "RobotConfig", "RunConfig", "SampleConfig",
+    "MonitorConfig", "Payload", "PlanningConfig", "ReconstructionConfig", "RobotConfig", "RunConfig", "SampleConfig",
     "Scenario", "SimConfig", "TrajectoryConfig", "check_geometry", "iter_keys", "key_table_markdown",
     "load_scenario", "parse_override", "scenario_from_dict"]
 
@@ -411,7 +412,6 @@ def check_geometry(s: Scenario, bad: "frozenset[str] | set[str]" = frozenset()) 
     ``bad``: keys whose own value was invalid (``s`` holds the default there); the checks that
     read one of them are skipped, so they report nothing about a value the user did not give.
     """
-    from drivers.robot_model import ARM_REACH_M, holder_frames, limits_for  # local: robot_model imports config
 
     p: list[str] = []
     h, smp, lab = s.holder, s.sample, s.lab

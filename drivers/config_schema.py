@@ -460,6 +460,16 @@ class ReconstructionConfig:
 
 
 @dataclass(frozen=True)
+class Payload:
+    """What the arm carries past its flange: the holder (gripper part, POM cylinder with the
+    calibration helix) and the sample on its mounting plate. The components that model the
+    arm's geometry or load (the box, the lab, the planning scene, the monitor's self filter,
+    the detector) take this, not the two sections separately."""
+    holder: HolderConfig = field(default_factory=HolderConfig)
+    sample: SampleConfig = field(default_factory=SampleConfig)
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = _f("default", "", "scenario name")
     seed: int = _f(0, "", "seed of every random process of the run", 0, 2**63 - 1)
@@ -484,6 +494,11 @@ class Scenario:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     reconstruction: ReconstructionConfig = field(default_factory=ReconstructionConfig)
+
+    @property
+    def payload(self) -> Payload:
+        """The holder and the sample together (``holder``, ``sample``)."""
+        return Payload(self.holder, self.sample)
 
 #: Arm driver names the factory knows (see drivers.factory).
 ARM_DRIVERS = ("sim", "franka")

@@ -138,7 +138,7 @@ def make_detector(scenario: Scenario, arm=None):
 
 def ground_truth(scenario: Scenario):
     """The simulated phantom's attenuation as a function of points: ``mu(points_mm)`` takes
-    (n, 3) points in the SAMPLE frame (``hil.results``: the cylinder frame moved along its
+    (n, 3) points in the SAMPLE frame (``hil.reporting.results``: the cylinder frame moved along its
     axis to the sample centre), mm, and returns (n,) linear attenuation coefficients, 1/mm.
     Monochromatic: the detector's coefficients; polychromatic (``detector.spectrum =
     'poly'``): each material's at the spectrum's signal-weighted mean energy.

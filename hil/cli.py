@@ -121,7 +121,7 @@ def _load(args: argparse.Namespace) -> Scenario:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from drivers.factory import make_arm
-    from hil.demo import run_demo
+    from hil.execution.demo import run_demo
 
     scenario = _load(args)
     print(f"scenario {scenario.name!r} from {args.config} (seed {scenario.seed}, driver {scenario.driver.arm}, "
@@ -142,7 +142,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    from hil.planner import plan_acquisition
+    from hil.planning.planner import plan_acquisition
 
     scenario = _load(args)
     res = plan_acquisition(scenario, use_cache=not args.no_cache)
@@ -163,7 +163,7 @@ def _latest_run(scenario: Scenario) -> Path:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from hil.acquisition import new_run_dir, write_scenario
+    from hil.execution.acquisition import new_run_dir, write_scenario
 
     if args.resume:
         first = _load(args)
@@ -185,11 +185,11 @@ def _execute_run(scenario: Scenario, run_dir: Path, resume: bool = False):
     """Plan (or load the cached plan), execute the acquisition into ``run_dir`` and write its
     report; the RunSummary, or None if the run stopped (the report is written either way)."""
     from drivers.factory import make_arm
-    from hil.acquisition import Acquisition, RunError
-    from hil.projections import imaging
-    from hil.plan_store import PlanFileError, load_plan_file, save_plan_file
-    from hil.planner import plan_acquisition
-    from hil.results import write_run_report
+    from hil.execution.acquisition import Acquisition, RunError
+    from hil.imaging.projections import imaging
+    from hil.planning.plan_store import PlanFileError, load_plan_file, save_plan_file
+    from hil.planning.planner import plan_acquisition
+    from hil.reporting.results import write_run_report
 
     print(f"scenario {scenario.name!r}: {scenario.trajectory.kind} trajectory, {scenario.holder.gripper} gripper, "
           f"driver {scenario.driver.arm}, run directory {run_dir}")
@@ -253,7 +253,7 @@ def _make_guard(scenario: Scenario, arm):
         print("collision monitor: off" + ("" if scenario.monitor.enabled else " (monitor.enabled = false)"))
         return None
     from drivers.factory import make_cameras
-    from hil.guard import MonitorGuard
+    from hil.execution.guard import MonitorGuard
     from safety.monitor import CollisionMonitor
 
     cams = make_cameras(scenario, arm)
@@ -263,8 +263,8 @@ def _make_guard(scenario: Scenario, arm):
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from hil.plan_store import PlanFileError, load_plan_file
-    from hil.results import write_run_report
+    from hil.planning.plan_store import PlanFileError, load_plan_file
+    from hil.reporting.results import write_run_report
 
     d = args.run_dir
     if not (d / "scenario.toml").exists() or not (d / "plan.json").exists():
@@ -307,8 +307,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
 def _cmd_compare(args: argparse.Namespace) -> int:
     import time
 
-    from hil.acquisition import new_run_dir, write_scenario
-    from hil.compare import CompareError, compare_runs
+    from hil.execution.acquisition import new_run_dir, write_scenario
+    from hil.studies.compare import CompareError, compare_runs
     from hil.reconstruction import ReconstructionError
 
     scenario = _load(args)
@@ -354,12 +354,12 @@ def _number_list(flag: str, text: "str | None", scale: float, lo: float, hi: flo
 
 
 def _cmd_reachability(args: argparse.Namespace) -> int:
-    from hil.reachability import sweep
+    from hil.studies.reachability import sweep
 
     scenario = _load(args)
     if args.why:
-        from hil.planner import plan_acquisition
-        from hil.reachability import unreachable_report, unreachable_summary
+        from hil.planning.planner import plan_acquisition
+        from hil.studies.reachability import unreachable_report, unreachable_summary
 
         plan = plan_acquisition(scenario, log=lambda s: print("  " + s)).plan
         rows = unreachable_report(scenario, plan, args.out)
@@ -369,7 +369,7 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}/unreachable.csv, unreachable.txt")
         return 0
     if args.gripper_search:
-        from hil import gripper_search as gs
+        from hil.studies import gripper_search as gs
 
         legs = _number_list("--legs-mm", args.legs_mm, 1e-3, 50.0, 500.0, "mm", "50,100,150") or gs.LEGS_M
         bends = _number_list("--bends-deg", args.bends_deg, 1.0, -180.0, 180.0, "deg", "0,90,180") or gs.BENDS_DEG
@@ -379,7 +379,7 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
     if (args.legs_mm or args.bends_deg) is not None:
         raise UsageError("--legs-mm and --bends-deg go with --gripper-search")
     if args.paddings is not None:
-        from hil.reachability import padding_sweep, padding_table
+        from hil.studies.reachability import padding_sweep, padding_table
 
         paddings = _number_list("--paddings", args.paddings, 1e-3, 0.0, 200.0, "mm", "0,5,10,20")
         rows = padding_sweep(scenario, args.out, paddings)
@@ -439,7 +439,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"arm error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:  # unwritable run or cache directory, full disk, ...
-        from hil.atomic import FileWriteError
+        from hil.common.atomic import FileWriteError
 
         where = (f" while writing {exc.filename}" if isinstance(exc, FileWriteError)
                  else f": {exc.filename}" if exc.filename else "")

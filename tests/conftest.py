@@ -13,7 +13,7 @@ from __future__ import annotations
 import pytest
 
 from drivers.config import Scenario
-from hil.workers import normal_scheduling
+from hil.common.workers import normal_scheduling
 from sim.lab import Lab
 
 

@@ -11,8 +11,8 @@ from typing import Optional
 from drivers.config import Scenario, scenario_from_dict
 from drivers.errors import ArmError
 from drivers.sim_arm import SimArmDriver
-from hil.acquisition import Acquisition, RunError, RunSummary
-from hil.journal import read_journal
+from hil.execution.acquisition import Acquisition, RunError, RunSummary
+from hil.execution.journal import read_journal
 
 
 def small_scenario(tmp: Path, faults: list[dict], seed: int = 4, count: int = 6) -> Scenario:

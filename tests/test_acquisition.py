@@ -23,11 +23,11 @@ from drivers.config import scenario_from_dict
 from drivers.lab_geometry import LabBox
 from drivers.robot_model import base_transform, forward_kinematics, holder_frames, limits_for
 from drivers.sim_arm import SimArmDriver
-from hil.acquisition import Acquisition, recorded_waypoints
-from hil.journal import read_journal
-from hil.plan_store import plan_path
-from hil.planner import chain_segments, plan_acquisition
-from hil.scene import PlanningScene
+from hil.execution.acquisition import Acquisition, recorded_waypoints
+from hil.execution.journal import read_journal
+from hil.planning.plan_store import plan_path
+from hil.planning.planner import chain_segments, plan_acquisition
+from hil.planning.scene import PlanningScene
 from tests.procs import alive as _alive
 from tests.procs import children as _children
 
@@ -284,8 +284,8 @@ def test_camera_error_while_waiting_after_a_monitor_stop_is_journaled_and_fails_
     and in the RunError after monitor.max_wait_s (issue 11)."""
     import types
 
-    from hil.acquisition import MonitorStopped, RunError
-    from hil.journal import Journal
+    from hil.execution.acquisition import MonitorStopped, RunError
+    from hil.execution.journal import Journal
 
     sc = scenario_from_dict({"monitor": {"max_wait_s": 1.0, "clear_wait_s": 0.1}})
 
@@ -325,7 +325,7 @@ def test_the_path_home_backs_out_of_the_padding_the_recovery_moved_into(planned,
     geometry without padding), and plans home from there. A pose that actually collides has
     no path home (NoPath: the run stops)."""
     from drivers.sim_arm import SimArmDriver
-    from hil.acquisition import NoPath
+    from hil.execution.acquisition import NoPath
 
     sc, plan = planned
     scene = PlanningScene(sc)

@@ -1,4 +1,4 @@
-"""Closed-form Panda IK with q7 given (hil.analytic_ik): completeness, soundness, unreachable
+"""Closed-form Panda IK with q7 given (hil.planning.analytic_ik): completeness, soundness, unreachable
 targets, shapes. Poses are flange (link8) poses in the base frame (link0), m and rad; the
 reference forward kinematics is drivers.robot_model.forward_kinematics (frame 8)."""
 
@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from drivers.robot_model import forward_kinematics, limits_for
-from hil import analytic_ik as aik
+from hil.planning import analytic_ik as aik
 
 LIM = limits_for("panda")
 POS_TOL_M = 1e-9

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.atomic import FileWriteError, atomic_open, atomic_write_bytes, atomic_write_text
+from hil.common.atomic import FileWriteError, atomic_open, atomic_write_bytes, atomic_write_text
 from hil.cli import DEFAULT_CONFIG, main
-from hil.journal import Journal, read_journal
-from hil.plan_store import load_plan_file, plan_path
+from hil.execution.journal import Journal, read_journal
+from hil.planning.plan_store import load_plan_file, plan_path
 
 ENOSPC_TEXT = os.strerror(errno.ENOSPC)  # "No space left on device"
 
@@ -130,7 +130,7 @@ def test_journal_writes_non_finite_numbers_as_null_strict_json(tmp_path):
 def test_report_readers_take_null_numbers_from_the_journal(tmp_path):
     from drivers.config import scenario_from_dict
     from drivers.detector import ConeBeamGeometry
-    from hil.results import calibration_text, write_geometry
+    from hil.reporting.results import calibration_text, write_geometry
 
     sc = scenario_from_dict({})
     geometry = ConeBeamGeometry.from_lab(sc.lab, 4)
@@ -159,10 +159,10 @@ def test_journal_tolerates_a_torn_last_line_with_a_note(tmp_path, caplog):
         j.write("exposure", waypoint=3)
     with open(path, "ab") as f:
         f.write(b'{"type": "exposure", "waypoi')  # a write cut off by a kill or a full disk
-    with caplog.at_level(logging.WARNING, logger="hil.journal"):
+    with caplog.at_level(logging.WARNING, logger="hil.execution.journal"):
         recs = read_journal(path)
     assert [r["type"] for r in recs] == ["start", "exposure"]
-    notes = [r.getMessage() for r in caplog.records if r.name == "hil.journal"]
+    notes = [r.getMessage() for r in caplog.records if r.name == "hil.execution.journal"]
     assert len(notes) == 1 and str(path) in notes[0] and "last line is incomplete" in notes[0], notes
     with Journal(path) as j:  # appending goes on after it: the torn line is ended first
         j.write("done")
@@ -318,7 +318,7 @@ def test_real_full_disk_new_run_then_resume(tiny_disk, tmp_path, capsys):
     """The disk fills while a new run writes plan.json: the run stops naming the file and no
     truncated plan.json is left; with space again, --resume completes the run."""
     from drivers.config import load_scenario
-    from hil.acquisition import write_scenario
+    from hil.execution.acquisition import write_scenario
 
     sets = SHORT + ("trajectory.circular_count=24", f"planning.cache_dir='{tmp_path / 'cache'}'",
                     f"run.output_dir='{tiny_disk / 'runs'}'")

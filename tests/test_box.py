@@ -13,7 +13,7 @@ from drivers.config import FaultConfig, Scenario, scenario_from_dict
 from drivers.errors import CommandRejected, MotionAborted, RecoveryFailed, UserStopped
 from drivers.robot_model import JointLimits, limits_for
 from drivers.sim_arm import SimArmDriver
-from hil.timing import time_path, time_segment
+from hil.planning.timing import time_path, time_segment
 from sim.box import DT, ControllerBox
 
 LIM = limits_for("panda")

@@ -15,7 +15,7 @@ import pytest
 from drivers.config import HolderConfig, Scenario, scenario_from_dict
 from drivers.robot_model import (capsule_frame, forward_kinematics, holder_capsules, holder_frames, limits_for,
                                  self_collision_pairs)
-from hil.timing import time_segment
+from hil.planning.timing import time_segment
 from sim.box import DT, ControllerBox
 from drivers.franka_volumes import BOX_SELF_COLLISION_PAIRS, FRANKA_SC_VOLUMES
 from sim.franka_sc import (box_capsules, box_self_collision_model,

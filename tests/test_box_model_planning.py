@@ -10,10 +10,10 @@ from drivers.config import scenario_from_dict
 from drivers.errors import ArmError
 from drivers.robot_model import limits_for
 from drivers.sim_arm import SimArmDriver
-from hil.acquisition import Acquisition
-from hil.box_model import BoxModelCheck
-from hil.journal import read_journal
-from hil.planner import plan_acquisition
+from hil.execution.acquisition import Acquisition
+from hil.planning.box_model import BoxModelCheck
+from hil.execution.journal import read_journal
+from hil.planning.planner import plan_acquisition
 from sim.franka_sc import box_self_collision_model
 
 LIM = limits_for("panda")

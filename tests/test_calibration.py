@@ -19,10 +19,10 @@ import pytest
 from drivers.config import Scenario, load_scenario
 from drivers.detector import ConeBeamGeometry
 from drivers.robot_model import helix_points, holder_frames, transform
-from hil.calibration import (HelixCalibrator, ImageError, pose_error, reprojection_error_px,
+from hil.imaging.calibration import (HelixCalibrator, ImageError, pose_error, reprojection_error_px,
                              sample_volume_points, to_lab)
-from hil.journal import read_journal
-from hil.projections import _calibrate_file, read_projection, write_projection
+from hil.execution.journal import read_journal
+from hil.imaging.projections import _calibrate_file, read_projection, write_projection
 from sim import phantom
 from sim.arm_accuracy import ArmErrorModel, pose_difference
 from sim.sim_detector import SimDetector
@@ -85,7 +85,7 @@ def test_sphere_shadows_are_centred_on_an_independent_pinhole_projection():
 
 @pytest.fixture(scope="module")
 def kin_and_qs():
-    from hil.ik import ArmKinematics
+    from hil.planning.ik import ArmKinematics
 
     rng = np.random.default_rng(3)
     home = np.radians(SC.robot.home_deg)
@@ -264,7 +264,7 @@ def test_run_calibrates_at_least_100_views_to_a_tenth_of_a_pixel(run):
 
 
 def test_run_writes_tiffs_and_the_calibrated_geometry(run):
-    from hil.geometry_export import read_rtk_geometry
+    from hil.imaging.geometry_export import read_rtk_geometry
 
     sc, run_dir, records = run
     exp, cal = _views(records)
@@ -371,7 +371,7 @@ def test_pool_survives_a_killed_worker(tmp_path):
     import os
     import signal
 
-    from hil.projections import CalibrationPool
+    from hil.imaging.projections import CalibrationPool
 
     g = ConeBeamGeometry.from_lab(SC.lab, 4)
     poses = [_tilted(40.0 + 5 * k, 10.0 * k) for k in range(6)]

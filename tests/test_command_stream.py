@@ -10,7 +10,7 @@ import pytest
 from drivers.command_stream import CommandStream, Headroom, box_history, brake_profile, end_state
 from drivers.config import scenario_from_dict
 from drivers.robot_model import limits_for
-from hil.timing import time_path
+from hil.planning.timing import time_path
 from sim.box import ControllerBox
 
 LIM = limits_for("panda")

@@ -1,4 +1,4 @@
-"""Issue 7, items 2 and 3: ``hil compare`` (hil.compare) and the polychromatic source
+"""Issue 7, items 2 and 3: ``hil compare`` (hil.studies.compare) and the polychromatic source
 (sim.spectrum): the metrics on known inputs, the fixed profiles against the phantom's ground
 truth, beam hardening, and the command end to end on two tiny runs."""
 
@@ -13,7 +13,7 @@ import pytest
 from drivers.config import load_scenario
 from drivers.errors import ConfigurationError
 from drivers.factory import ground_truth
-from hil import compare as cmp
+from hil.studies import compare as cmp
 from sim import phantom
 from sim.spectrum import tube_spectrum
 

@@ -62,7 +62,7 @@ def test_demo_recovers_from_a_reflex_whose_exception_carries_no_log():
     from drivers.config import load_scenario
     from drivers.errors import MotionAborted
     from drivers.sim_arm import SimArmDriver
-    from hil.demo import run_demo
+    from hil.execution.demo import run_demo
 
     class NoLogArm(SimArmDriver):
         def execute(self, trajectory, stop_condition=None):
@@ -88,7 +88,7 @@ def test_demo_through_the_franka_driver_against_the_emulator(tmp_path):
 
     from drivers.config import load_scenario
     from drivers.franka_arm import FrankaArmDriver
-    from hil.demo import run_demo
+    from hil.execution.demo import run_demo
 
     sys.path.insert(0, str(ROOT / "tests"))
     from fci_server_process import ServerProcess

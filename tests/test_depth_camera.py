@@ -461,7 +461,7 @@ def test_sim_cameras_render_the_cycle_a_stop_condition_sees():
     """During a motion, a camera read from the stop condition renders the arm at that very
     cycle (the driver's live_state) and stamps the frame with its time, at the frame rate."""
     from drivers.sim_arm import SimArmDriver
-    from hil.timing import time_path
+    from hil.planning.timing import time_path
     scen = dataclasses.replace(SCENARIO, cameras=cfg(backend="sim", positions_m=((0.9, -0.95, 0.6),),
                                                      look_at_m=((0.0, -0.45, 0.0),)))
     arm = SimArmDriver(scen)

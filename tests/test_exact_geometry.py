@@ -1,4 +1,4 @@
-"""The exact planning geometry (issue 12, item 1): the numpy decisions of ``hil.hull_check``
+"""The exact planning geometry (issue 12, item 1): the numpy decisions of ``hil.planning.hull_check``
 against python-fcl, the link 5 - link 7 table, the pairs left out, the holder's primitives,
 and a plan checked against the link *meshes* (not the hulls the planner used)."""
 
@@ -15,7 +15,7 @@ from drivers.link_bounds import coarse_vertices, link7_in_link5, pair_table
 from drivers.link_geometry import ArmHulls, hulls_fingerprint, hulls_of, link_mesh, link_reach
 from drivers.robot_model import (JOINT_ORIGINS, forward_kinematics, holder_capsules, holder_primitives, limits_for,
                                  transform)
-from hil.scene import PlanningScene
+from hil.planning.scene import PlanningScene
 
 LIM = limits_for("panda")
 REQ = fcl.DistanceRequest(enable_signed_distance=True)
@@ -178,7 +178,7 @@ def test_a_plan_keeps_the_padding_from_every_object_measured_on_the_meshes(tmp_p
     """A small spherical plan on the default (exact) geometry: at every way-point and along
     every path (5 mm joint steps), each link's triangle *mesh* (python-fcl BVH, not the hull the
     planner used) keeps at least the padding from the beam box and every lab object."""
-    from hil.planner import plan_acquisition
+    from hil.planning.planner import plan_acquisition
 
     sc = load_scenario("configs/default.toml", ("trajectory.n_side=2", "planning.workers=1",
                                                 f"planning.cache_dir='{tmp_path}'"))
@@ -225,7 +225,7 @@ def test_blockers_name_what_keeps_a_configuration_invalid(scene):
     beyond[0] = LIM.q_max[0] + 0.1
     rng = np.random.default_rng(12)
     qs = np.vstack([home, forearm_in_table, beyond, rng.uniform(LIM.q_min, LIM.q_max, (300, 7))])
-    from hil.reachability import blockers
+    from hil.studies.reachability import blockers
 
     got = blockers(scene, qs)
     assert got[0] == set() and scene.is_valid(home)
@@ -240,8 +240,8 @@ def test_the_why_report_names_what_blocks_the_unreachable_way_points(tmp_path):
     """``unreachable_report`` on a small plan: one row per unreachable way-point; a way-point
     the complete search marked unreachable has no valid configuration among those drawn, and
     every row that drew some names its blockers."""
-    from hil.planner import plan_acquisition
-    from hil.reachability import unreachable_report, unreachable_summary
+    from hil.planning.planner import plan_acquisition
+    from hil.studies.reachability import unreachable_report, unreachable_summary
 
     sc = load_scenario("configs/default.toml", ("trajectory.n_side=2", "planning.workers=1",
                                                 f"planning.cache_dir='{tmp_path}'"))

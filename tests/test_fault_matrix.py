@@ -19,7 +19,7 @@ from __future__ import annotations
 import pytest
 
 from drivers.sim_arm import SimArmDriver
-from hil.planner import plan_acquisition
+from hil.planning.planner import plan_acquisition
 from tests.fault_cells import assert_every_waypoint_once, first_log_time, run_to_completion, small_scenario
 
 KINDS = {

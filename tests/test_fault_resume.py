@@ -8,7 +8,7 @@ import pytest
 
 from drivers.config import FaultConfig
 from drivers.sim_arm import SimArmDriver
-from hil.planner import plan_acquisition
+from hil.planning.planner import plan_acquisition
 from tests.fault_cells import (KillAtMotion, assert_every_waypoint_once, run_to_completion, small_scenario)
 
 FAULTS = [{"kind": "reflex", "reflex": "cartesian_reflex", "motion": 2, "after_s": 0.3},

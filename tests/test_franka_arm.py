@@ -20,7 +20,7 @@ from drivers.config import load_scenario
 from drivers.errors import CommandRejected, MotionAborted
 from drivers.robot_model import home_rad, limits_for
 from fci_server_process import ServerProcess  # noqa: E402  (tests/fci_server_process.py)
-from hil.timing import time_path
+from hil.planning.timing import time_path
 
 
 REPO = Path(__file__).resolve().parents[1]
@@ -114,7 +114,7 @@ def test_the_control_loops_real_time_class_ends_with_the_motion(arm):
 def test_pool_workers_leave_an_inherited_real_time_class():
     from concurrent.futures import ProcessPoolExecutor
 
-    from hil.workers import exit_with_parent
+    from hil.common.workers import exit_with_parent
 
     if os.geteuid() != 0:
         pytest.skip("setting SCHED_FIFO needs root or CAP_SYS_NICE")
@@ -191,9 +191,9 @@ def test_short_acquisition_through_pylibfranka_matches_the_in_process_run(tmp_pa
     failed, the same joint states at every exposure within tracking tolerance."""
     from drivers.franka_arm import FrankaArmDriver
     from drivers.sim_arm import SimArmDriver
-    from hil.acquisition import Acquisition
-    from hil.journal import read_journal
-    from hil.planner import plan_acquisition
+    from hil.execution.acquisition import Acquisition
+    from hil.execution.journal import read_journal
+    from hil.planning.planner import plan_acquisition
 
     cfg = REPO / "configs" / "emulator.toml"
     srv = ServerProcess(tmp_path, (f"planning.cache_dir='{tmp_path / 'cache'}'",), config=cfg).start()
@@ -247,7 +247,7 @@ def test_real_robot_scenario_differs_from_the_emulator_one_only_in_the_driver():
 
 
 def test_no_simulated_images_of_a_real_arm(tmp_path):
-    from hil.projections import imaging
+    from hil.imaging.projections import imaging
 
     sc = load_scenario(REPO / "configs" / "franka.toml")
     lines: list[str] = []

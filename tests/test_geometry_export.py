@@ -1,4 +1,4 @@
-"""hil.geometry_export: object-frame view geometry for our pixels, ASTRA cone_vec and RTK.
+"""hil.imaging.geometry_export: object-frame view geometry for our pixels, ASTRA cone_vec and RTK.
 
 Each exporter is checked against ``ConeBeamGeometry.project_points`` of the lab-mapped points,
 through an independent re-implementation of the toolbox's documented convention here. The
@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from drivers.config import load_scenario
-from hil import geometry_export as ge
+from hil.imaging import geometry_export as ge
 from sim.xray import ConeBeamGeometry
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -393,7 +393,7 @@ def test_write_rtk_geometry_round_trips(lab_geometry, tmp_path):
 
 
 def test_module_imports_neither_pybullet_nor_sim():
-    code = ("import sys, hil.geometry_export\n"
+    code = ("import sys, hil.imaging.geometry_export\n"
             "bad = [m for m in sys.modules if m.split('.')[0] in ('pybullet', 'pybullet_data', 'sim')]\n"
             "assert not bad, bad")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)

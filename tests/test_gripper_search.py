@@ -1,5 +1,5 @@
 """The curved gripper's bend direction (``holder.curved_bend_deg``) and its design search
-(``hil.gripper_search``, ``hil reachability --gripper-search``)."""
+(``hil.studies.gripper_search``, ``hil reachability --gripper-search``)."""
 
 from __future__ import annotations
 
@@ -48,8 +48,8 @@ def test_the_search_scores_a_design_as_the_planner_plans_it(tmp_path):
     """Stage 1's count for one design is the number of way-points the planner's own IK stage
     finds reachable for that gripper on the same views (here a plan at N_side = 5 is the
     search's sphere)."""
-    from hil.gripper_search import SEARCH_N_SIDE, design_scenario, grid_search
-    from hil.planner import plan_acquisition
+    from hil.studies.gripper_search import SEARCH_N_SIDE, design_scenario, grid_search
+    from hil.planning.planner import plan_acquisition
 
     (row,) = grid_search(SC, (0.1,), (45.0,), progress=False)
     assert (row["leg1_mm"], row["leg2_mm"], row["bend_deg"]) == (100.0, 100.0, 45.0)

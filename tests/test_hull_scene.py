@@ -10,8 +10,8 @@ import pytest
 from drivers.config import load_scenario
 from drivers.link_geometry import ArmHulls, placed_objects
 from drivers.robot_model import forward_kinematics, limits_for
-from hil.ik_search import SearchGrid, ViewSearch
-from hil.scene import PlanningScene
+from hil.planning.ik_search import SearchGrid, ViewSearch
+from hil.planning.scene import PlanningScene
 
 LIM = limits_for("panda")
 

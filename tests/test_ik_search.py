@@ -1,4 +1,4 @@
-"""The exhaustive grid IK of views (hil.ik_search): it finds every valid grid configuration,
+"""The exhaustive grid IK of views (hil.planning.ik_search): it finds every valid grid configuration,
 and a view is unreachable exactly when the scene blocks every one of them."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import pytest
 
 from drivers.config import scenario_from_dict
 from drivers.robot_model import base_transform, forward_kinematics, holder_frames
-from hil.analytic_ik import ik_flange
-from hil.ik_search import SearchGrid, ViewSearch
-from hil.sampling import lab_from_sample_rotation, sample_waypoints
-from hil.scene import PlanningScene
+from hil.planning.analytic_ik import ik_flange
+from hil.planning.ik_search import SearchGrid, ViewSearch
+from hil.planning.sampling import lab_from_sample_rotation, sample_waypoints
+from hil.planning.scene import PlanningScene
 
 GRID = SearchGrid(roll_step_deg=30.0, q7_step_deg=12.0)
 

@@ -8,7 +8,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_hil_and_driver_interfaces_do_not_import_pybullet():
-    code = ("import sys, hil.cli, hil.demo, hil.timing, drivers.base, drivers.config, drivers.errors, "
+    code = ("import sys, hil.cli, hil.execution.demo, hil.planning.timing, drivers.base, drivers.config, drivers.errors, "
             "drivers.factory, drivers.robot_model, drivers.trajectory\n"
             "bad = [m for m in sys.modules if m.split('.')[0] in ('pybullet', 'pybullet_data', 'sim')]\n"
             "assert not bad, bad")

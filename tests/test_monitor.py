@@ -40,7 +40,7 @@ from drivers.sim_depth_camera import render_true_depth
 from drivers.depth_camera import DepthFrame, Intrinsics, camera_pose_look_at
 from drivers.lab_geometry import static_boxes
 from drivers.robot_model import capsule_frame, home_rad, limits_for
-from hil.timing import time_segment
+from hil.planning.timing import time_segment
 from safety.monitor import STAGES, CollisionMonitor, MonitorDecision
 from safety.self_filter import HOLDER_LINK, RobotBody, SelfFilter, segment_distances
 from sim.lab import Lab
@@ -523,7 +523,7 @@ def test_thin_rod_in_the_path_stops_from_the_look_ahead(clean_scene, monitor):
     traj, i = _moving_arm()
     horizon = int(round(scene.scenario.monitor.horizon_s / 0.001))
     q_now = traj[i]
-    future = traj[i:i + horizon + 1:10]  # every 10 ms, as hil.guard passes it
+    future = traj[i:i + horizon + 1:10]  # every 10 ms, as hil.execution.guard passes it
     body = scene.body
     ends_end = body.capsules_at(future[-1])[0]
     hold = np.flatnonzero(body.links == HOLDER_LINK)[-1]

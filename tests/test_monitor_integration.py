@@ -10,8 +10,8 @@ from drivers.config import FaultConfig, scenario_from_dict
 from drivers.factory import make_cameras
 from drivers.robot_model import limits_for
 from drivers.sim_arm import SimArmDriver
-from hil.guard import MonitorGuard
-from hil.timing import time_segment
+from hil.execution.guard import MonitorGuard
+from hil.planning.timing import time_segment
 from safety.monitor import CollisionMonitor
 
 LIM = limits_for("panda")
@@ -108,9 +108,9 @@ def test_a_frozen_camera_stops_the_arm():
 
 
 def test_small_spherical_run_with_an_empty_hutch_has_no_stops(tmp_path):
-    from hil.acquisition import Acquisition
-    from hil.journal import read_journal
-    from hil.planner import plan_acquisition
+    from hil.execution.acquisition import Acquisition
+    from hil.execution.journal import read_journal
+    from hil.planning.planner import plan_acquisition
 
     # N_side = 1: the 12 HEALPix base pixels, spread over the whole sphere (the full 1200-view
     # run is the slow test below)
@@ -134,9 +134,9 @@ def test_small_spherical_run_with_an_empty_hutch_has_no_stops(tmp_path):
 def test_full_runs_with_an_empty_hutch_have_no_stops(tmp_path, kind):
     """The whole 900-view circle and 1200-view sphere under the monitor: the self-filter
     removes the arm, holder and sample in every pose (slow: about 10 min each)."""
-    from hil.acquisition import Acquisition
-    from hil.journal import read_journal
-    from hil.planner import plan_acquisition
+    from hil.execution.acquisition import Acquisition
+    from hil.execution.journal import read_journal
+    from hil.planning.planner import plan_acquisition
 
     sc = scenario_from_dict({"seed": 3, "cameras": {"backend": "sim"}, "trajectory": {"kind": kind},
                              "planning": {"cache_dir": str(tmp_path / "cache")}})
@@ -163,9 +163,9 @@ def test_full_runs_with_an_empty_hutch_have_no_stops(tmp_path, kind):
 @pytest.mark.parametrize("policy", ["resume", "abort"])
 def test_run_stop_is_journaled_then_resumed_or_aborted(tmp_path, policy):
     from drivers.robot_model import base_transform, forward_kinematics
-    from hil.acquisition import Acquisition, RunError
-    from hil.journal import read_journal
-    from hil.planner import plan_acquisition
+    from hil.execution.acquisition import Acquisition, RunError
+    from hil.execution.journal import read_journal
+    from hil.planning.planner import plan_acquisition
     import math
 
     base = {"seed": 3, "cameras": {"backend": "sim"}, "trajectory": {"kind": "circular", "circular_count": 12},

@@ -5,7 +5,7 @@ import itertools
 import numpy as np
 
 from drivers.robot_model import limits_for
-from hil.ordering import choose_candidates, optimised_order, segment_time_estimate
+from hil.planning.ordering import choose_candidates, optimised_order, segment_time_estimate
 
 LIM = limits_for("panda")
 

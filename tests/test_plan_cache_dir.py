@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.plan_store import plan_path, save_plan
+from hil.planning.plan_store import plan_path, save_plan
 from test_plan_store import _plan  # noqa: E402  (tests/test_plan_store.py: a small consistent plan)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -33,8 +33,8 @@ def test_directory_at_the_cache_file_path_names_it_and_says_what_to_do(tmp_path:
 
 def test_cli_plan_with_a_directory_at_the_cache_file_path(tmp_path: Path):
     from drivers.config import load_scenario
-    from hil.identifiers import environment_id, request_id
-    from hil.scene import PlanningScene
+    from hil.planning.identifiers import environment_id, request_id
+    from hil.planning.scene import PlanningScene
 
     sets = ("trajectory.n_side=1", "planning.workers=1", f"planning.cache_dir='{tmp_path / 'cache'}'")
     sc = load_scenario(ROOT / "configs" / "default.toml", sets)

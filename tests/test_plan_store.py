@@ -1,4 +1,4 @@
-"""Tests of hil.identifiers (canonical JSON, the environment and request ids) and hil.plan_store
+"""Tests of hil.planning.identifiers (canonical JSON, the environment and request ids) and hil.planning.plan_store
 (the plan file: exact round trip, and every kind of unusable file rejected with its reason).
 
 Units: joint values in rad, lengths in m, durations in s.
@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from drivers.config import scenario_from_dict
-from hil.identifiers import canonical_json, environment_id, request_id
-from hil.plan_store import (FORMAT_VERSION, Piece, Plan, PlanFileError, check_plan, load_plan,
+from hil.planning.identifiers import canonical_json, environment_id, request_id
+from hil.planning.plan_store import (FORMAT_VERSION, Piece, Plan, PlanFileError, check_plan, load_plan,
                             load_plan_file, plan_path, save_plan)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -154,7 +154,7 @@ def test_request_id_ignores_seed_workers_and_cache_dir():
 
 
 def test_identifiers_do_not_import_the_simulator(tmp_path):
-    code = ("import sys, numpy as np; import hil.identifiers, hil.plan_store, hil.report as r; "
+    code = ("import sys, numpy as np; import hil.planning.identifiers, hil.planning.plan_store, hil.reporting.report as r; "
             "r.coverage_map(sys.argv[1], np.zeros(2), np.zeros(2), ['executed', 'failed'], 't'); "
             "bad = [m for m in sys.modules if m == 'pybullet' or m == 'sim' or m.startswith('sim.') "
             "or m == 'matplotlib.pyplot']; print(bad); sys.exit(1 if bad else 0)")
@@ -254,7 +254,7 @@ def test_plan_arrays_are_read_only_copies():
 
 
 def test_missing_file_gives_none(tmp_path, caplog):
-    with caplog.at_level(logging.INFO, logger="hil.plan_store"):
+    with caplog.at_level(logging.INFO, logger="hil.planning.plan_store"):
         assert load_plan(tmp_path, ENV, REQ) is None
     assert "no cached plan" in caplog.text
 
@@ -263,7 +263,7 @@ def _assert_rejected(tmp_path, caplog, path: Path, match: str, env: str = ENV, r
     with pytest.raises(PlanFileError, match=match) as exc:
         load_plan_file(path, env, req)
     assert exc.value.path == path and exc.value.reason in str(exc.value)
-    with caplog.at_level(logging.WARNING, logger="hil.plan_store"):
+    with caplog.at_level(logging.WARNING, logger="hil.planning.plan_store"):
         assert load_plan(path.parent, env, req) is None
     assert exc.value.reason in caplog.text
 

@@ -21,9 +21,9 @@ import pytest
 from drivers.config import ReconstructionConfig, Scenario, load_scenario
 from drivers.detector import ConeBeamGeometry
 from drivers.robot_model import holder_frames
-from hil import geometry_export as ge
+from hil.imaging import geometry_export as ge
 from hil import reconstruction as rec
-from hil.projections import flat_names, read_projection, take_flats
+from hil.imaging.projections import flat_names, read_projection, take_flats
 from sim import phantom
 from sim.sim_detector import SimDetector, gain_map
 
@@ -168,8 +168,8 @@ def test_flats_have_their_own_noise_and_leave_the_exposures_alone(tmp_path):
 
 def test_flats_need_the_holder_out_of_the_beam():
     from drivers.robot_model import home_rad, transform
-    from hil.ik import ArmKinematics
-    from hil.projections import holder_in_beam
+    from hil.planning.ik import ArmKinematics
+    from hil.imaging.projections import holder_in_beam
 
     g = ConeBeamGeometry.from_lab(SC.lab, 4)
     at_home = ArmKinematics(SC).cylinder_pose(home_rad(SC))

@@ -1,4 +1,4 @@
-"""Tests of hil.report: the paper's statistics tables (text and CSV) and the Mollweide coverage map."""
+"""Tests of hil.reporting.report: the paper's statistics tables (text and CSV) and the Mollweide coverage map."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from hil.report import (StatsRow, coverage_map, directions_to_lonlat, format_ratio, reachability_table,
+from hil.reporting.report import (StatsRow, coverage_map, directions_to_lonlat, format_ratio, reachability_table,
                         write_csv)
 
 #: The paper's counts (Table "Trajectory poses statistics"), used as our own test numbers.

@@ -1,4 +1,4 @@
-"""Way-point sampling (hil.sampling): HEALPix pixel centres, even subsets, the circle, and
+"""Way-point sampling (hil.planning.sampling): HEALPix pixel centres, even subsets, the circle, and
 the lab-from-sample rotation of a view direction.
 
 Directions are unit vectors in the sample frame (z = holder axis); angles in rad.
@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from drivers.config import TrajectoryConfig
-from hil.sampling import (Waypoint, effective_n_side, fibonacci_directions, lab_from_sample_rotation,
+from hil.planning.sampling import (Waypoint, effective_n_side, fibonacci_directions, lab_from_sample_rotation,
                           sample_waypoints, view_direction)
 
 E_X = np.array([1.0, 0.0, 0.0])

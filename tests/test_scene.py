@@ -13,7 +13,7 @@ import pytest
 from drivers.config import scenario_from_dict
 from drivers.lab_geometry import LabBox
 from drivers.robot_model import base_transform, forward_kinematics, holder_capsules, home_rad, limits_for
-from hil.scene import PlanningScene, segment_box_dist2, segment_segment_dist2
+from hil.planning.scene import PlanningScene, segment_box_dist2, segment_segment_dist2
 
 #: this file tests the capsule model (planning.link_geometry = "capsules", its padding before
 #: issue 12); the exact geometry (the default) is tested in test_hull_scene.py

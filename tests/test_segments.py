@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import hil.segments as segments
+import hil.planning.segments as segments
 from drivers.config import Scenario
 from drivers.lab_geometry import LabBox
 from drivers.robot_model import home_rad
-from hil.scene import PlanningScene
-from hil.segments import SegmentPath, path_valid, plan_segment
+from hil.planning.scene import PlanningScene
+from hil.planning.segments import SegmentPath, path_valid, plan_segment
 
 ROOT = Path(__file__).resolve().parent.parent
 SC = Scenario()
@@ -103,7 +103,7 @@ def test_same_seed_same_path_in_a_fresh_process(blocked):
     code = (
         "import hashlib, numpy as np\n"
         "from tests.test_segments import QA, QB, PL, blocked_scene\n"
-        "from hil.segments import plan_segment\n"
+        "from hil.planning.segments import plan_segment\n"
         "p = plan_segment(blocked_scene(), QA, QB, PL, seed=11)\n"
         "print(hashlib.sha256(p.waypoints.tobytes()).hexdigest())\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)

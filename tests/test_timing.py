@@ -1,4 +1,4 @@
-"""Tests of hil.timing: straight joint-space segments timed rest to rest by 1-DoF Ruckig.
+"""Tests of hil.planning.timing: straight joint-space segments timed rest to rest by 1-DoF Ruckig.
 
 Units: rad, rad/s, rad/s^2, rad/s^3, s; joint space J1..J7 of the Panda.
 """
@@ -14,7 +14,7 @@ from ruckig import InputParameter, Ruckig, Trajectory
 
 from drivers.robot_model import limits_for
 from drivers.trajectory import CYCLE_S, JointTrajectory
-from hil.timing import TimedSegment, time_path, time_path_segments, time_segment
+from hil.planning.timing import TimedSegment, time_path, time_path_segments, time_segment
 
 LIM = limits_for("panda")
 DT = CYCLE_S

@@ -95,7 +95,7 @@ def _geometry() -> tuple[float, float, float, float, float, float, float]:
     if not np.allclose(rpy, want_rpy, atol=1e-12, rtol=0.0) or any(
             np.any(xyz[k][list(idx)] != 0.0) for k, idx in zero):
         raise RuntimeError("drivers.robot_model.JOINT_ORIGINS no longer has the Panda's structure; "
-                           "hil.analytic_ik must be re-derived")
+                           "hil.planning.analytic_ik must be re-derived")
     return (float(xyz[0][2]), float(-xyz[2][1]), float(xyz[3][0]), float(xyz[4][0]), float(xyz[4][1]),
             float(xyz[6][0]), float(xyz[7][2]))
 

@@ -9,7 +9,7 @@ When it is blocked, OMPL's RRTConnect plans in the 7-D box of the official joint
 shortened with OMPL's rope shortcut (``ropeShortcutPath``: deterministic, farthest states
 first, intermediate points too) and then vertex reduction (``reduceVertices``, seeded), no
 time limit, so the result does not depend on the machine's speed. Not ``simplifyMax``: the arm
-stops at every vertex (``hil.timing``), and its B-spline smoothing adds vertices; on the 21
+stops at every vertex (``hil.planning.timing``), and its B-spline smoothing adds vertices; on the 21
 pieces of the default plan that need RRTConnect the rope shortcut gave 28 % less motion
 time (43.1 s against 59.9 s) in less than half the simplification time (3.0 s against
 6.4 s, one core). Then every edge of the
@@ -184,7 +184,7 @@ def plan_segment(scene, q0, q1, planning: PlanningConfig, seed: int, *,
     """A verified collision-free joint path from q0 to q1 (rad), or None when unreachable.
 
     Args:
-        scene: a ``hil.scene.PlanningScene``.
+        scene: a ``hil.planning.scene.PlanningScene``.
         q0, q1: start and goal, 7 joint positions each, rad.
         planning: ``check_step_rad`` (straight line and motion checks), ``verify_step_rad``
             (re-verification of the final path), ``rrt_time_s`` (RRTConnect budget per attempt).

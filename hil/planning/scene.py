@@ -49,8 +49,8 @@ import fcl
 import numpy as np
 
 from drivers.lab_geometry import LabBox, static_boxes
-from hil.box_model import BoxModelCheck
-from hil.geometry import segment_box_dist2, segment_segment_dist2
+from hil.planning.box_model import BoxModelCheck
+from hil.planning.distances import segment_box_dist2, segment_segment_dist2
 from drivers.robot_model import (JOINT_ORIGINS, LINK_CAPSULES, base_transform, capsule_frame, holder_capsules,
                                  holder_primitives, limits_for, self_collision_pairs, transform)
 
@@ -253,7 +253,7 @@ class PlanningScene:
         #: the exact narrow phase (planning.link_geometry = "hulls"), or None (capsules only)
         self.hulls = None
         if hulls:
-            from hil.hull_check import HullNarrowPhase
+            from hil.planning.hull_check import HullNarrowPhase
 
             self.hulls = HullNarrowPhase(np.array([o.lo for o in self.obstacles]).reshape(-1, 3),
                                          np.array([o.hi for o in self.obstacles]).reshape(-1, 3),

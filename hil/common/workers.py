@@ -6,7 +6,7 @@ their pybullet scenes and a core each, re-parented to PID 1. ``exit_with_parent`
 each worker (as the pool's ``initializer``, or from one): a daemon thread polls the parent
 PID and ends the worker with ``os._exit`` once the parent is gone (re-parenting changes
 ``os.getppid()``), whatever the worker's main thread is doing. Used by the planning pool
-(``hil.planner``) and the calibration pool (``hil.projections``). It also puts the worker
+(``hil.planning.planner``) and the calibration pool (``hil.imaging.projections``). It also puts the worker
 in the normal scheduling class (``normal_scheduling``).
 """
 

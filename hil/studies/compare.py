@@ -20,7 +20,7 @@ settings, and compares each with the simulated phantom's ground truth
 
 Output in ``OUT`` (default ``runs/compare-<time>``): ``comparison.json``, ``comparison.md``
 (the table), ``slices.png`` (truth, circular, spherical in the three planes through the
-sample centre) and ``profiles.png``. Frames: the sample frame of ``hil.results``, mm.
+sample centre) and ``profiles.png``. Frames: the sample frame of ``hil.reporting.results``, mm.
 """
 
 from __future__ import annotations
@@ -337,7 +337,7 @@ def compare_runs(runs: dict[str, Path], scenario: Scenario, out_dir: Path, views
               "reconstruction": {"method": "cg", "iterations": cfg.iterations, "regularisation": cfg.regularisation,
                                  "size": cfg.size, "spacing_mm": cfg.spacing_mm},
               "detector": {"spectrum": getattr(scenario.detector, "spectrum", "mono")},
-              "frame": "sample frame (hil.results), mm", "metrics": m,
+              "frame": "sample frame (hil.reporting.results), mm", "metrics": m,
               "reconstruction_summaries": recs}
     (out_dir / "comparison.md").write_text(table_markdown(result))
     title = (f"{keep} views each, cg {cfg.iterations} it., {cfg.size}^3 x {cfg.spacing_mm:g} mm, "

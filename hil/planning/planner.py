@@ -1,18 +1,18 @@
 """Plan an acquisition: way-points, IK candidates, order, candidate choice, segments, timing.
 
-1. Way-points from the trajectory config (``hil.sampling``).
+1. Way-points from the trajectory config (``hil.planning.sampling``).
 2. For every way-point, diverse IK candidates that are valid in the planning scene
-   (``hil.ik`` + ``hil.scene``); none means ``unreachable_ik``. Worker processes take
+   (``hil.planning.ik`` + ``hil.planning.scene``); none means ``unreachable_ik``. Worker processes take
    contiguous runs of way-points, each seeded by its predecessor's solutions.
-3. The visiting order: the HEALPix (ring) order, or an optimised tour (``hil.ordering``).
+3. The visiting order: the HEALPix (ring) order, or an optimised tour (``hil.planning.ordering``).
 4. One candidate per way-point by dynamic programming on the estimated motion time.
-5. A collision-free path from each way-point to the next (``hil.segments``: the straight
+5. A collision-free path from each way-point to the next (``hil.planning.segments``: the straight
    joint line, else RRTConnect, verified). When i+1 cannot be reached from i, the other
    candidates of i+1 are tried; failing those, i+1 is marked ``unreachable_path`` and i is
    connected to i+2, as in the paper.
-6. Every straight piece of every path is timed with Ruckig (``hil.timing``).
+6. Every straight piece of every path is timed with Ruckig (``hil.planning.timing``).
 
-The plan is cached under the environment and request identifiers (``hil.plan_store``).
+The plan is cached under the environment and request identifiers (``hil.planning.plan_store``).
 """
 
 from __future__ import annotations
@@ -31,13 +31,13 @@ import numpy as np
 
 from drivers.config import Scenario
 from drivers.robot_model import home_rad, limits_for
-from hil.identifiers import environment_id, request_id
-from hil.ordering import choose_candidates, optimised_order
-from hil.plan_store import Piece, Plan, load_plan, save_plan
-from hil.progress import Progress
-from hil.sampling import sample_waypoints
-from hil.timing import time_path_segments
-from hil.workers import exit_with_parent
+from hil.planning.identifiers import environment_id, request_id
+from hil.planning.ordering import choose_candidates, optimised_order
+from hil.planning.plan_store import Piece, Plan, load_plan, save_plan
+from hil.common.progress import Progress
+from hil.planning.sampling import sample_waypoints
+from hil.planning.timing import time_path_segments
+from hil.common.workers import exit_with_parent
 
 Log = Callable[[str], None]
 
@@ -59,8 +59,8 @@ _WORKER: dict = {}
 
 
 def _worker_objects(scenario: Scenario):
-    from hil.ik import ArmKinematics
-    from hil.scene import PlanningScene
+    from hil.planning.ik import ArmKinematics
+    from hil.planning.scene import PlanningScene
 
     if _WORKER.get("scenario") != scenario:  # built once per process and scenario
         _WORKER.clear()
@@ -78,7 +78,7 @@ def _ik_chunk(args) -> list[tuple[np.ndarray, int]]:
     out: list[tuple[np.ndarray, int]] = []
     prev: list[np.ndarray] = []
     if pc.ik_search == "complete":
-        from hil.ik_search import SearchGrid, ViewSearch, diverse
+        from hil.planning.ik_search import SearchGrid, ViewSearch, diverse
 
         grids = (SearchGrid(pc.ik_candidate_roll_step_deg, pc.ik_candidate_q7_step_deg),
                  SearchGrid(pc.ik_roll_step_deg, pc.ik_q7_step_deg))
@@ -111,7 +111,7 @@ def ik_for_directions(scenario: Scenario, directions) -> list[tuple[np.ndarray, 
 
 def _segment_chunk(args) -> list:
     """Per job (q0, q1, seed): ((waypoints, method) or None, the clearance of q1 in m)."""
-    from hil.segments import plan_segment
+    from hil.planning.segments import plan_segment
 
     scenario, jobs = args
     _, scene = _worker_objects(scenario)
@@ -142,7 +142,7 @@ def _chunks(items: Sequence, n: int) -> list[list]:
 def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool = True,
                      log: Log = print, scene=None) -> PlanResult:
     """Plan (or load from the cache) the acquisition the scenario asks for."""
-    from hil.scene import PlanningScene
+    from hil.planning.scene import PlanningScene
 
     t0 = time.perf_counter()
     scene = scene or PlanningScene(scenario)
@@ -244,7 +244,7 @@ def chain_segments(scenario: Scenario, scene, order: Sequence[int], cands: Seque
     i+2 (the paper's rule). ``q_sel`` (way-point -> chosen configuration) is updated when
     another candidate is taken. Returns the pieces in visiting order (durations not yet set).
     """
-    from hil.segments import plan_segment
+    from hil.planning.segments import plan_segment
 
     first = list(first) if first is not None else [None] * len(order)
 

@@ -17,9 +17,9 @@ import numpy as np
 
 
 from drivers.config import Scenario
-from hil.planner import plan_acquisition
-from hil.report import reachability_table, write_csv
-from hil.results import calibrated_count, stats_row, waypoint_outcomes, write_run_report
+from hil.planning.planner import plan_acquisition
+from hil.reporting.report import reachability_table, write_csv
+from hil.reporting.results import calibrated_count, stats_row, waypoint_outcomes, write_run_report
 
 #: (gripper, trajectory, scene variant, the paper's reachability in %)
 CASES = (
@@ -45,9 +45,9 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
     table.csv and a run directory with journal, report and coverage map per case into
     ``out_dir``; returns the table text."""
     from drivers.factory import make_arm
-    from hil.acquisition import Acquisition, write_scenario
-    from hil.journal import read_journal
-    from hil.projections import imaging
+    from hil.execution.acquisition import Acquisition, write_scenario
+    from hil.execution.journal import read_journal
+    from hil.imaging.projections import imaging
     from drivers.errors import ArmError
 
     out_dir = Path(out_dir)
@@ -133,8 +133,8 @@ def padding_sweep(base: Scenario, out_dir: Path, paddings_m: "tuple[float, ...]"
 
     from drivers.errors import ArmError
     from drivers.factory import make_arm
-    from hil.acquisition import Acquisition
-    from hil.journal import read_journal
+    from hil.execution.acquisition import Acquisition
+    from hil.execution.journal import read_journal
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -200,7 +200,7 @@ def _padding_plot(rows: list[dict], path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from hil.atomic import atomic_open
+    from hil.common.atomic import atomic_open
 
     fig = Figure(figsize=(10, 4), dpi=100)
     FigureCanvasAgg(fig)
@@ -277,9 +277,9 @@ def unreachable_report(scenario: Scenario, plan, out_dir: Path, sample: int = 40
     import csv
     from collections import Counter
 
-    from hil.analytic_ik import ik_flange_pairs, within_limits
-    from hil.ik_search import SearchGrid, ViewSearch
-    from hil.scene import PlanningScene
+    from hil.planning.analytic_ik import ik_flange_pairs, within_limits
+    from hil.planning.ik_search import SearchGrid, ViewSearch
+    from hil.planning.scene import PlanningScene
 
     pl = scenario.planning
     scene = PlanningScene(scenario)

@@ -17,7 +17,7 @@ Journal records (``journal.jsonl`` in the run directory, one JSON object per lin
   the run directory), ``reported_pose`` (4x4 lab-from-cylinder told to the detector) and, from
   a simulator only, ``sim_true_pose`` (where the holder truly was).
 - ``calibration``: ``exposure``, ``ok``, ``reason``, ``pose`` (calibrated 4x4 lab-from-cylinder),
-  ``rms_px``, ``detected``, ``rejected``, ``matched``, ``times_ms`` (``hil.calibration``).
+  ``rms_px``, ``detected``, ``rejected``, ``matched``, ``times_ms`` (``hil.imaging.calibration``).
 - ``reflex``: ``waypoint`` being approached, ``errors`` (flag names), ``time_s``, ``detail``.
 - ``recovery``: ``q_after`` (rad), ``time_s``.
 - ``failed``: ``waypoint`` not imaged because of a reflex (or no path back into the plan).
@@ -46,10 +46,10 @@ from drivers.base import ArmDriver, FaultProgress, FiredFault, RobotMode
 from drivers.config import Scenario
 from drivers.errors import ArmError, MotionAborted, RecoveryFailed, UserStopped
 from drivers.robot_model import home_rad, limits_for
-from hil.journal import Journal, read_journal
-from hil.plan_store import Plan
-from hil.progress import Progress
-from hil.timing import time_path
+from hil.execution.journal import Journal, read_journal
+from hil.planning.plan_store import Plan
+from hil.common.progress import Progress
+from hil.planning.timing import time_path
 
 Log = Callable[[str], None]
 
@@ -104,8 +104,8 @@ def new_run_dir(scenario: Scenario) -> Path:
 
 def write_scenario(scenario: Scenario, path: Path) -> None:
     """The effective scenario (after --set overrides) as TOML, so a resume uses the same.
-    Written atomically (``hil.atomic``: never half a file, even on a full disk)."""
-    from hil.atomic import atomic_write_text
+    Written atomically (``hil.common.atomic``: never half a file, even on a full disk)."""
+    from hil.common.atomic import atomic_write_text
 
     atomic_write_text(path, tomli_w.dumps(_tomlable(dataclasses.asdict(scenario))))
 
@@ -141,8 +141,8 @@ class Acquisition:
 
     def __init__(self, scenario: Scenario, plan: Plan, arm: ArmDriver, run_dir: Path, scene=None,
                  log: Log = print, progress: bool = True, guard=None, detector=None, pool=None):
-        from hil.ik import ArmKinematics
-        from hil.scene import PlanningScene
+        from hil.planning.ik import ArmKinematics
+        from hil.planning.scene import PlanningScene
 
         self.scenario, self.plan, self.arm, self.run_dir = scenario, plan, arm, Path(run_dir)
         self.scene = scene or PlanningScene(scenario)
@@ -151,10 +151,10 @@ class Acquisition:
         self.home = home_rad(scenario)
         self.log, self.progress = log, progress
         self._live_seed = scenario.seed * 7919 + 17
-        self.guard = guard  # a hil.guard.MonitorGuard, or None: no collision monitor
+        self.guard = guard  # a hil.execution.guard.MonitorGuard, or None: no collision monitor
         self.stops = 0
         self.detector = detector  # a drivers.detector.Detector, or None: no images
-        self.pool = pool  # a hil.projections.CalibrationPool, or None: no calibration
+        self.pool = pool  # a hil.imaging.projections.CalibrationPool, or None: no calibration
         self._next_exposure = 0
         self._faults_journaled: set[int] = set()
         self._motions = 0  # motions the box has started, across resumed sessions
@@ -316,7 +316,7 @@ class Acquisition:
         """A planned path q0 -> q1 (rad) in ``scene`` (default: the run's), or None. With
         ``tries`` > 1, a failed query is repeated with a new seed and twice the RRTConnect
         budget (iterations and wall-clock safety net) each time."""
-        from hil.segments import plan_segment
+        from hil.planning.segments import plan_segment
 
         planning = self.scenario.planning
         for k in range(tries):
@@ -394,7 +394,7 @@ class Acquisition:
     def _scene_with(self, beam: bool = True, **planning):
         """The run's planning scene with these ``planning`` settings, and without the beam box
         for ``beam=False`` (built once each)."""
-        from hil.scene import PlanningScene
+        from hil.planning.scene import PlanningScene
 
         cache = self.__dict__.setdefault("_scenes", {})
         key = (beam, *sorted(planning.items()))
@@ -416,7 +416,7 @@ class Acquisition:
                       motions=self._motions)
         name = None
         if self.detector is not None:
-            from hil.projections import write_projection
+            from hil.imaging.projections import write_projection
 
             index = self._next_exposure
             reported = self.kin.cylinder_pose(st.q)

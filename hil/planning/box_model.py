@@ -20,7 +20,7 @@ import numpy as np
 from drivers.config import HolderConfig, LabConfig, SampleConfig
 from drivers.franka_volumes import BOX_SELF_COLLISION_PAIRS, franka_sc_segments
 from drivers.robot_model import base_transform, forward_kinematics, holder_capsules
-from hil.geometry import segment_segment_dist2
+from hil.planning.distances import segment_segment_dist2
 
 HOLDER_LINK = 8
 

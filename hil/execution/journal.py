@@ -2,15 +2,15 @@
 
 A run that is killed loses nothing already written: every record is written with one
 ``write`` of a complete line, then fsynced. A line cut off by a kill or a crash is skipped on
-reading (it was never a complete record), with a warning on logger ``hil.journal`` naming
+reading (it was never a complete record), with a warning on logger ``hil.execution.journal`` naming
 the file and the line; the next ``Journal`` on the file ends that line first, so the next
 record starts on a line of its own. A write that fails (a full disk: ENOSPC) is undone (the
-file is cut back to its last complete record) and raises ``hil.atomic.FileWriteError``
+file is cut back to its last complete record) and raises ``hil.common.atomic.FileWriteError``
 naming the journal file; every record written before stays.
 
 Strict JSON: non-finite floats (NaN, inf) are written as ``null``, never as the
 non-standard ``NaN`` / ``Infinity`` (a reader that wants NaN maps None back, e.g.
-``np.asarray(r["direction"], dtype=float)``). Record types are listed in ``hil.acquisition``.
+``np.asarray(r["direction"], dtype=float)``). Record types are listed in ``hil.execution.acquisition``.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from hil.atomic import write_all, write_error
+from hil.common.atomic import write_all, write_error
 
-log = logging.getLogger("hil.journal")
+log = logging.getLogger("hil.execution.journal")
 
 
 def _plain(obj: Any) -> Any:
@@ -111,7 +111,7 @@ _NOTED: set = set()
 def read_journal(path: "str | Path") -> list[dict]:
     """Every complete record of a journal. A line that is not a complete record (the last one
     cut off by a kill or a crash, or a damaged one) is skipped, with a warning on logger
-    ``hil.journal`` (once per line and process) naming the file and the line."""
+    ``hil.execution.journal`` (once per line and process) naming the file and the line."""
     out = []
     p = Path(path)
     if not p.exists():

@@ -1,6 +1,6 @@
 """The on-disk plan format and the plan cache.
 
-A plan is cached under its two identifiers (``hil.identifiers``): the environment id (the
+A plan is cached under its two identifiers (``hil.planning.identifiers``): the environment id (the
 configuration space) and the request id (the trajectory asked for). It is reused only when
 the file is intact and both ids inside it equal the current ones; otherwise the caller
 replans, as the paper does.
@@ -8,7 +8,7 @@ replans, as the paper does.
 File
 ----
 One UTF-8 JSON file per plan, ``<cache_dir>/plan-<env_id[:16]>-<request_id[:16]>.json``,
-written atomically (``hil.atomic``: a temporary file in the same directory, fsync, ``os.replace``), so a
+written atomically (``hil.common.atomic``: a temporary file in the same directory, fsync, ``os.replace``), so a
 crash never leaves a half-written file under the final name. The layout is meant to be read
 by people: the header first, one key per line, every joint configuration or direction on
 its own line. Top level, in this order::
@@ -18,8 +18,8 @@ its own line. Top level, in this order::
       "version": 2,                   # FORMAT_VERSION; other versions are rejected
       "sha256":  "<64 hex>",          # integrity: sha256 of canonical_json(document without "sha256")
       "meta": {
-        "env_id":     "<64 hex>",     # hil.identifiers.environment_id
-        "request_id": "<64 hex>",     # hil.identifiers.request_id
+        "env_id":     "<64 hex>",     # hil.planning.identifiers.environment_id
+        "request_id": "<64 hex>",     # hil.planning.identifiers.request_id
         "created":    "2025-01-31T12:00:00+00:00",   # ISO 8601, informational only
         "kind":       "spherical",    # trajectory kind (trajectory.kind)
         "summary": {                  # redundant counts for a reader; checked on load
@@ -62,7 +62,7 @@ way-points; pieces chaining start_q -> q[order[0]] -> q[order[1]] -> ... with eq
 (within CHAIN_TOL_RAD) and ``from``/``to`` following ``order``; k - 1 finite non-negative
 durations per piece; every joint value finite; the summary equal to the recomputed one.
 
-``load_plan`` returns None (and logs the reason at WARNING on logger ``hil.plan_store``;
+``load_plan`` returns None (and logs the reason at WARNING on logger ``hil.planning.plan_store``;
 a missing file at INFO) so the caller replans; ``save_plan`` refuses an inconsistent plan
 with ``ValueError``.
 """
@@ -81,14 +81,14 @@ from typing import Any, Optional
 
 import numpy as np
 
-from hil.atomic import atomic_write_text
-from hil.identifiers import canonical_json
+from hil.common.atomic import atomic_write_text
+from hil.planning.identifiers import canonical_json
 
 __all__ = ["Piece", "Plan", "PlanFileError", "PlanCacheError", "STATUSES", "FORMAT", "FORMAT_VERSION", "CHAIN_TOL_RAD",
            "plan_path", "save_plan", "save_plan_file", "plan_file_text", "load_plan", "load_plan_file",
            "check_plan", "now_iso"]
 
-log = logging.getLogger("hil.plan_store")
+log = logging.getLogger("hil.planning.plan_store")
 
 FORMAT = "hil-plan"
 FORMAT_VERSION = 2  # 2: valid_counts and clearance_m per way-point
@@ -172,7 +172,7 @@ class Plan:
     """A planned trajectory: the way-points, their status and configuration, and the pieces.
 
     Attributes:
-        env_id, request_id: the identifiers (hil.identifiers) the plan was made for.
+        env_id, request_id: the identifiers (hil.planning.identifiers) the plan was made for.
         created: ISO 8601 time of planning, informational.
         kind: trajectory kind ("spherical" or "circular").
         directions: (N, 3) unit view directions of the way-points, lab frame.
@@ -411,7 +411,7 @@ def plan_file_text(plan: Plan) -> str:
 
 
 def save_plan_file(plan: Plan, path: "str | Path") -> Path:
-    """Write ``plan`` atomically to ``path`` (``hil.atomic``: the file is either the old one or
+    """Write ``plan`` atomically to ``path`` (``hil.common.atomic``: the file is either the old one or
     complete; a failed write raises ``FileWriteError`` naming ``path``). Raises ValueError for an
     inconsistent plan. Used for the cache and for a run directory's ``plan.json``."""
     return atomic_write_text(path, plan_file_text(plan), encoding="ascii")
@@ -562,7 +562,7 @@ def load_plan(cache_dir: "str | Path", env_id: str, request_id: str) -> Optional
     """The cached plan for (env_id, request_id), or None when there is none usable.
 
     A missing file is logged at INFO, a rejected one (PlanFileError) at WARNING with its
-    reason, on logger ``hil.plan_store``; either way the caller replans (and save_plan then
+    reason, on logger ``hil.planning.plan_store``; either way the caller replans (and save_plan then
     replaces the rejected file).
     """
     path = plan_path(cache_dir, env_id, request_id)

@@ -17,7 +17,7 @@ from drivers.base import ArmDriver
 from drivers.config import Scenario
 from drivers.errors import MotionAborted
 from drivers.robot_model import limits_for
-from hil.timing import time_segment
+from hil.planning.timing import time_segment
 
 MAX_ATTEMPTS = 3  # tries per segment before the demo gives up
 

@@ -33,7 +33,7 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 
 from drivers.config import Scenario
-from hil.workers import exit_with_parent
+from hil.common.workers import exit_with_parent
 
 PROJECTIONS_DIR = "projections"
 
@@ -60,7 +60,7 @@ def write_projection(run_dir: Path, index: int, image: np.ndarray, meta: dict, n
     Returns the name relative to ``run_dir``."""
     import tifffile
 
-    from hil.journal import _plain
+    from hil.execution.journal import _plain
 
     name = projection_name(index) if name is None else name
     path = Path(run_dir) / name
@@ -121,7 +121,7 @@ _CALIBRATOR = None
 
 def _init_worker(scenario: Scenario, geometry, parent: int) -> None:
     global _CALIBRATOR
-    from hil.calibration import HelixCalibrator
+    from hil.imaging.calibration import HelixCalibrator
 
     exit_with_parent(parent)  # a killed run must not leave workers behind
     _CALIBRATOR = HelixCalibrator.from_scenario(scenario, geometry)
@@ -137,7 +137,7 @@ def result_fields(result) -> dict:
 
 def _calibrate_file(path: str, reported_pose: np.ndarray, calibrator=None) -> dict:
     """Calibrate one saved projection; never raises for a bad image (the reason says why)."""
-    from hil.calibration import ImageError
+    from hil.imaging.calibration import ImageError
 
     cal = calibrator or _CALIBRATOR
     try:
@@ -178,7 +178,7 @@ class CalibrationPool:
             self._in_line()
 
     def _in_line(self) -> None:
-        from hil.calibration import HelixCalibrator
+        from hil.imaging.calibration import HelixCalibrator
 
         self._calibrator = HelixCalibrator.from_scenario(self._scenario, self._geometry)
 
@@ -295,7 +295,7 @@ def take_flats(detector, run_dir: Path, count: int, exposure_s: float, time_s: f
 def _start_flats(scenario: Scenario, arm, detector, run_dir: Path, log: Callable[[str], None]) -> None:
     """The flat fields at the start of imaging, if the holder is out of the beam where the
     joint sensors say the arm is (at the home pose it is); otherwise none, said so."""
-    from hil.ik import ArmKinematics
+    from hil.planning.ik import ArmKinematics
 
     try:
         st = arm.read_state()

@@ -10,7 +10,7 @@ The search, two stages:
 
 1. **Grid, IK only.** Every design of the grid (by default legs 50 to 150 mm in 25 mm steps,
    bend directions every 45 degrees: 200 designs) is scored by the complete IK search of the
-   planner (``hil.planner.ik_for_directions``: the candidate grid, then the completeness
+   planner (``hil.planning.planner.ik_for_directions``: the candidate grid, then the completeness
    grid, in the exact planning scene with its paddings) on a coarser sphere (HEALPix
    N_side = 5, 300 views) and circle (90 views): a view counts when it has a valid
    configuration. Paths between views are not planned here; on the full plans they cost
@@ -37,9 +37,9 @@ from typing import Sequence
 import numpy as np
 
 from drivers.config import Scenario
-from hil.progress import Progress
-from hil.sampling import sample_waypoints
-from hil.workers import exit_with_parent
+from hil.common.progress import Progress
+from hil.planning.sampling import sample_waypoints
+from hil.common.workers import exit_with_parent
 
 #: The default grid: leg lengths (m) for both legs, and bend directions (deg).
 LEGS_M = (0.050, 0.075, 0.100, 0.125, 0.150)
@@ -77,7 +77,7 @@ def search_directions(base: Scenario) -> tuple[np.ndarray, np.ndarray]:
 
 def _score(args) -> dict:
     """Stage 1 for one design: views with a valid configuration on the sphere and the circle."""
-    from hil.planner import ik_for_directions
+    from hil.planning.planner import ik_for_directions
 
     base, leg1, leg2, bend, sphere, circle = args
     sc = design_scenario(base, leg1, leg2, bend, "spherical")
@@ -119,7 +119,7 @@ def grid_search(base: Scenario, legs_m: Sequence[float] = LEGS_M, bends_deg: Seq
 def full_plans(base: Scenario, designs: Sequence[tuple[float, float, float]], progress: bool = True) -> list[dict]:
     """Stage 2: plan the sphere and the circle at the scenario's resolution for the straight
     gripper and each (leg1 m, leg2 m, bend deg) design; rows with the planned counts."""
-    from hil.planner import plan_acquisition
+    from hil.planning.planner import plan_acquisition
 
     cases: list[tuple[str, Scenario, Scenario]] = []
     straight = dataclasses.replace(base.holder, gripper="straight")
@@ -169,7 +169,7 @@ def _plot(rows: list[dict], path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from hil.atomic import atomic_open
+    from hil.common.atomic import atomic_open
 
     bends = sorted({r["bend_deg"] for r in rows})
     legs = sorted({r["leg1_mm"] for r in rows} | {r["leg2_mm"] for r in rows})
@@ -208,7 +208,7 @@ def gripper_search(base: Scenario, out_dir: Path, legs_m: Sequence[float] = LEGS
                    bends_deg: Sequence[float] = BENDS_DEG, top: int = TOP, progress: bool = True) -> str:
     """Both stages; writes ``gripper-grid.csv``, ``gripper-plans.csv``, ``gripper-search.txt``
     and ``gripper-grid.png`` into ``out_dir``; returns the text."""
-    from hil.atomic import atomic_open
+    from hil.common.atomic import atomic_open
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,7 @@ isocentre, x along the central ray from the source to the detector, z up), lengt
 angles in rad, joint positions (7,) in rad ordered J1..J7. The sample frame is the holder's
 ``sample_centre`` (z along the holder axis); a way-point is a view direction ``d`` in that
 frame, reached when the lab-from-sample rotation R has ``R @ d = e_x`` (see
-``hil.sampling``), with the roll about the beam axis free.
+``hil.planning.sampling``), with the roll about the beam axis free.
 
 The arm is a pinocchio model of ``drivers.robot_model.kinematic_urdf``, its base placed at
 ``lab.robot_base_xyz_m`` / ``lab.robot_base_yaw_deg``, so ``data.oMf`` and ``data.oMi`` are
@@ -26,7 +26,7 @@ from scipy.linalg.lapack import dposv
 
 from drivers.config import Scenario
 from drivers.robot_model import base_transform, holder_frames, home_rad, kinematic_urdf, limits_for
-from hil.sampling import lab_from_sample_rotation
+from hil.planning.sampling import lab_from_sample_rotation
 
 #: Solutions closer than this in joint space (Euclidean norm over J1..J7, rad) are one.
 DUPLICATE_RAD = 0.05

@@ -15,10 +15,10 @@ sample's reconstruction is centred on the origin; millimetres.
 * ``astra_cone_vec.txt``: ASTRA ``cone_vec`` rows (12 numbers, object mm).
 * ``rtk_geometry.xml``: RTK ThreeDCircularProjectionGeometry.
 
-Conventions of the three forms: ``hil.geometry_export``.
+Conventions of the three forms: ``hil.imaging.geometry_export``.
 
 Every file here (and report.txt, stats.csv, coverage.png) is written atomically
-(``hil.atomic``): a kill or a full disk leaves the previous version, never half a file.
+(``hil.common.atomic``): a kill or a full disk leaves the previous version, never half a file.
 Journal numbers that are ``null`` (non-finite when written) are read as NaN.
 """
 
@@ -31,11 +31,11 @@ from typing import Optional
 import numpy as np
 
 from drivers.config import Scenario
-from drivers.robot_model import holder_frames
-from hil.atomic import atomic_open, atomic_path, atomic_write_text
-from hil.journal import read_journal
-from hil.plan_store import Plan
-from hil.report import PAPER_ROWS, StatsRow, coverage_map, reachability_table, write_csv
+from hil.common.atomic import atomic_open, atomic_path, atomic_write_text
+from hil.execution.journal import read_journal
+from hil.imaging.records import calibrated_count, calibrations, image_exposures, lab_from_object, usable_exposures
+from hil.planning.plan_store import Plan
+from hil.reporting.report import PAPER_ROWS, StatsRow, coverage_map, reachability_table, write_csv
 
 
 def _num(x) -> float:
@@ -65,39 +65,9 @@ def stats_row(scenario: Scenario, plan: Plan, outcomes: "np.ndarray | None",
                     executed=executed, calibrated=calibrated if executed is not None else None)
 
 
-def calibrations(records: list[dict]) -> dict[int, dict]:
-    """The last ``calibration`` record of each exposure index."""
-    return {int(r["exposure"]): r for r in records if r["type"] == "calibration"}
-
-
-def image_exposures(records: list[dict]) -> list[dict]:
-    """The ``exposure`` records that have an image, in exposure order."""
-    return sorted((r for r in records if r["type"] == "exposure" and "exposure" in r), key=lambda r: r["exposure"])
-
-
-def usable_exposures(records: list[dict]) -> list[dict]:
-    """Way-point exposures (not homing) whose calibration succeeded, in exposure order: the
-    views fit for reconstruction (the "calibrated" of the paper's table)."""
-    cal = calibrations(records)
-    return [r for r in image_exposures(records) if r.get("use") and not r.get("homing")
-            and cal.get(int(r["exposure"]), {}).get("ok")]
-
-
-def calibrated_count(records: list[dict]) -> Optional[int]:
-    """How many way-point images were calibrated; None when the run took no images."""
-    return len(usable_exposures(records)) if image_exposures(records) else None
-
-
-def lab_from_object(scenario: Scenario, lab_from_cylinder: np.ndarray) -> np.ndarray:
-    """4x4 lab-from-object (the sample frame, see the module docstring) of a cylinder pose."""
-    frames = holder_frames(scenario.holder, scenario.sample)
-    cylinder_from_sample = np.linalg.inv(frames["cylinder"]) @ frames["sample_centre"]
-    return np.asarray(lab_from_cylinder, float) @ cylinder_from_sample
-
-
 def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geometry) -> list[dict]:
     """Write ``geometry/`` (see the module docstring); returns the usable exposure records."""
-    from hil.geometry_export import astra_cone_vec, projection_matrix, write_rtk_geometry
+    from hil.imaging.geometry_export import astra_cone_vec, projection_matrix, write_rtk_geometry
 
     out = Path(run_dir) / "geometry"
     out.mkdir(parents=True, exist_ok=True)
@@ -112,7 +82,7 @@ def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geome
         ok = bool(c and c["ok"])
         p = None
         if ok:
-            obj = lab_from_object(scenario, np.asarray(c["pose"]))
+            obj = lab_from_object(scenario.payload, np.asarray(c["pose"]))
             p = projection_matrix(geometry, obj)
             if int(r["exposure"]) in usable_ids:
                 mats.append(p.ravel())
@@ -124,7 +94,7 @@ def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geome
                      "" if c is None else c["matched"], "" if c is None else f"{_num(c.get('rms_px')):.4f}",
                      "" if c is None else f"{_num(c.get('predicted_px')):.4f}"]
                     + ([f"{v:.10g}" for v in p.ravel()] if p is not None else [""] * 12))
-    # every file atomically (hil.atomic): a full disk or a kill never leaves half a file
+    # every file atomically (hil.common.atomic): a full disk or a kill never leaves half a file
     with atomic_open(out / "views.csv", "w", newline="") as f:
         csv.writer(f).writerows(rows)
     atomic_write_text(out / "usable.txt", "".join(f"{r['image']}\n" for r in usable))
@@ -147,7 +117,7 @@ def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geome
 def calibration_text(scenario: Scenario, records: list[dict], geometry) -> str:
     """Calibration statistics of the run's images: counts, reasons of failures, segmentation
     and fit numbers, times; and, where the simulator recorded the truth, the accuracy."""
-    from hil.calibration import (HelixCalibrator, failure_kind, pose_error, reprojection_error_px,
+    from hil.imaging.calibration import (HelixCalibrator, failure_kind, pose_error, reprojection_error_px,
                                  sample_volume_points)
 
     cal = calibrations(records)
@@ -214,7 +184,7 @@ def lon_lat(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def write_run_report(run_dir: Path, scenario: Scenario, plan: Plan) -> str:
     """Write report.txt, stats.csv and coverage.png into ``run_dir``; returns the text."""
     run_dir = Path(run_dir)
-    from hil.projections import load_geometry
+    from hil.imaging.projections import load_geometry
 
     records = read_journal(run_dir / "journal.jsonl")
     outcomes = waypoint_outcomes(plan, records)
@@ -230,7 +200,7 @@ def write_run_report(run_dir: Path, scenario: Scenario, plan: Plan) -> str:
              f"pending way-points: {int(np.sum(outcomes == 'pending'))}\n")
     if geometry is not None:
         text += "\n" + calibration_text(scenario, records, geometry)
-    atomic_write_text(run_dir / "report.txt", text)  # these three atomically (hil.atomic)
+    atomic_write_text(run_dir / "report.txt", text)  # these three atomically (hil.common.atomic)
     write_csv(run_dir / "stats.csv", [row])
     lon, lat = lon_lat(plan.directions)
     status = np.where(outcomes == "pending", "failed", outcomes)  # not imaged (yet): shown like a failure

@@ -31,7 +31,7 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-from hil.atomic import atomic_open
+from hil.common.atomic import atomic_open
 
 __all__ = ["StatsRow", "PAPER_ROWS", "format_ratio", "percent_tenths", "reachability_table", "write_csv",
            "coverage_map", "directions_to_lonlat", "MAP_STATUSES"]
@@ -231,7 +231,7 @@ def coverage_map(path: "str | Path", lon_rad: np.ndarray, lat_rad: np.ndarray, s
         dpi: resolution; the figure is 10 x 5.6 in.
 
     Uses matplotlib's object API with the Agg canvas (no pyplot), so it never opens a window
-    whatever the backend. Written atomically (``hil.atomic``). The legend lists every status
+    whatever the backend. Written atomically (``hil.common.atomic``). The legend lists every status
     present with its count.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg

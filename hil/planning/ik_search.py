@@ -3,13 +3,13 @@
 A way-point asks for the sample centre at the isocentre and the view direction along the
 beam (lab +x); the roll about the beam is free, and the Panda has one redundant degree of
 freedom (q7). This module enumerates both on a grid, solves every grid cell in closed form
-with every branch (``hil.analytic_ik``: up to 8 per cell) and keeps the solutions that are
+with every branch (``hil.planning.analytic_ik``: up to 8 per cell) and keeps the solutions that are
 within the official limits and valid in the planning scene. A way-point is unreachable
 only when no grid solution is valid: at the grid's resolution the search is exhaustive,
 not a local search from seeds.
 
 Resolution: ``SearchGrid(roll_step_deg, q7_step_deg)``; rolls 0, step, ..., below 360 deg;
-q7 from its lower to its upper limit (both included, ``hil.analytic_ik.q7_grid``).
+q7 from its lower to its upper limit (both included, ``hil.planning.analytic_ik.q7_grid``).
 
 Frames: directions in the sample frame; configurations (7,) rad; the lab frame has its
 origin at the isocentre, x along the beam.
@@ -25,8 +25,8 @@ import numpy as np
 
 from drivers.config import Scenario
 from drivers.robot_model import JOINT_ORIGINS, base_transform, holder_frames, transform
-from hil.analytic_ik import ik_flange_pairs, q7_grid, within_limits
-from hil.sampling import lab_from_sample_rotation
+from hil.planning.analytic_ik import ik_flange_pairs, q7_grid, within_limits
+from hil.planning.sampling import lab_from_sample_rotation
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class ViewSolutions:
     Attributes:
         q: (K, 7) valid configurations, rad (within the official limits, valid in the scene).
         roll_rad: (K,) the roll of each, rad; ``q[:, 6]`` is its q7.
-        branch: (K,) the closed-form branch of each (``hil.analytic_ik``).
+        branch: (K,) the closed-form branch of each (``hil.planning.analytic_ik``).
         in_limits: solutions of the grid within the limits (valid or not).
     """
 
