@@ -35,6 +35,8 @@ from drivers.robot_model import home_rad, limits_for  # noqa: E402
 from hil.planning.timing import time_segment  # noqa: E402
 from sim.box import ControllerBox  # noqa: E402
 from sim.lab import Lab  # noqa: E402
+from sim.backends import lab_for
+from sim.backends import box_for
 
 
 def make_waypoints(scenario, lab: Lab, box: ControllerBox, seconds: float, rng: np.random.Generator):
@@ -58,7 +60,7 @@ def make_waypoints(scenario, lab: Lab, box: ControllerBox, seconds: float, rng: 
 
 
 def one_run(scenario, lab: Lab, segs, self_collision: bool) -> tuple[float, float]:
-    box = ControllerBox(scenario, lab)
+    box = box_for(scenario, lab)
     box.set_self_collision_check(self_collision)
     motion_s = 0.0
     t0 = time.perf_counter()
@@ -80,8 +82,8 @@ def main() -> int:
     ap.add_argument("--config", default=str(Path(__file__).resolve().parent.parent / "configs" / "default.toml"))
     args = ap.parse_args()
     scenario = load_scenario(args.config, ("faults=[]",))
-    lab = Lab(scenario, gui=False)
-    probe = ControllerBox(scenario, lab)
+    lab = lab_for(scenario, gui=False)
+    probe = box_for(scenario, lab)
     segs, total = make_waypoints(scenario, lab, probe, args.seconds, np.random.default_rng(scenario.seed))
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
                platform.processor())

@@ -49,10 +49,10 @@ from machine import describe  # noqa: E402  (benchmarks/machine.py)
 from drivers.config import load_scenario  # noqa: E402
 from hil.imaging.calibration import (HelixCalibrator, failure_kind, pose_error, reprojection_error_px,  # noqa: E402
                              sample_volume_points)
-from hil.planning.ik import ArmKinematics  # noqa: E402
+from hil.planning.ik import kinematics_for  # noqa: E402
 from hil.planning.planner import plan_acquisition  # noqa: E402
 from hil.common.progress import Progress  # noqa: E402
-from sim.arm_accuracy import ArmErrorModel  # noqa: E402
+from sim.backends import arm_errors_for
 from sim.sim_detector import SimDetector  # noqa: E402
 
 STAGES = ("segment", "match", "optimise", "total")
@@ -70,12 +70,12 @@ def machine(pinned) -> str:
 
 def render_views(scenario, indices, q) -> tuple[SimDetector, list]:
     """(detector, [(way-point, image, reported pose, true pose)]) for the way-points."""
-    kin = ArmKinematics(scenario)
-    truth = ArmErrorModel.from_scenario(scenario)
+    kin = kinematics_for(scenario)
+    truth = arm_errors_for(scenario)
     current = {"pose": np.eye(4)}
     cfg = scenario.detector
-    det = SimDetector(scenario, true_pose_source=lambda: current["pose"], binning=cfg.binning,
-                      photons=cfg.photons, gain_amplitude=cfg.gain_amplitude, noise=cfg.noise)
+    det = SimDetector(scenario.lab, scenario.payload, true_pose_source=lambda: current["pose"], binning=cfg.binning,
+                      photons=cfg.photons, gain_amplitude=cfg.gain_amplitude, noise=cfg.noise, seed=scenario.seed)
     views = []
     with Progress("render", len(indices)) as bar:
         for i in indices:

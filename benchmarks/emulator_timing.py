@@ -68,6 +68,7 @@ sys.path.insert(0, str(REPO))
 
 from machine import describe  # noqa: E402  (benchmarks/machine.py)
 from drivers.config import load_scenario  # noqa: E402
+from drivers.franka_arm import franka_arm  # noqa: E402
 from drivers.errors import MotionAborted  # noqa: E402
 from drivers.robot_model import home_rad, limits_for  # noqa: E402
 from hil.planning.timing import time_path, time_segment  # noqa: E402
@@ -116,13 +117,12 @@ def quiet_stdout():
 def check_path_offline(scenario, traj) -> float:
     """Stream the path through the in-process box with the lab (every check, no timing);
     raise if it trips. Returns the smallest self-collision distance (m, every 10th row)."""
-    from sim.box import ControllerBox
-    from sim.lab import Lab
+    from sim.backends import box_for, lab_for
 
     with quiet_stdout():
-        lab = Lab(scenario, gui=False)
+        lab = lab_for(scenario, gui=False)
     try:
-        box = ControllerBox(scenario, lab)
+        box = box_for(scenario, lab)
         box.start_motion()
         out = box.stream(traj.positions)
         if out.status != "finished":
@@ -240,7 +240,6 @@ class Run:
 
 
 def one_run(k: int, args, scenario, traj, home: np.ndarray, logdir: Path) -> Run:
-    from drivers.franka_arm import FrankaArmDriver
 
     run = Run(k)
     emu = Emulator(Path(args.config), logdir, f"run{k:02d}").start()
@@ -248,7 +247,7 @@ def one_run(k: int, args, scenario, traj, home: np.ndarray, logdir: Path) -> Run
                                      "driver.realtime='ignore'"))
     driver = None
     try:
-        driver = FrankaArmDriver(sc)
+        driver = franka_arm(sc)
         st = driver.read_state()
         if st.robot_mode.name != "IDLE" or st.current_errors or np.abs(st.q - home).max() > 1e-5:
             raise RuntimeError(f"fresh emulator not at rest at home: {st.robot_mode.name} {st.current_errors} "

@@ -51,13 +51,15 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 
 from machine import describe  # noqa: E402  (benchmarks/machine.py)
 from drivers.config import Scenario  # noqa: E402
-from drivers.sim_depth_camera import render_true_depth  # noqa: E402
+from sim.sim_depth_camera import render_true_depth  # noqa: E402
 from drivers.depth_camera import DepthFrame, Intrinsics, camera_pose_look_at  # noqa: E402
 from drivers.robot_model import capsule_frame, home_rad, limits_for  # noqa: E402
 from hil.planning.timing import time_segment  # noqa: E402
-from safety.monitor import STAGES, CollisionMonitor  # noqa: E402
+from safety.monitor import STAGES, CollisionMonitor, monitor_for  # noqa: E402
 from safety.self_filter import HOLDER_LINK  # noqa: E402
 from sim.lab import Lab  # noqa: E402
+from sim.backends import lab_for
+from sim.backends import sim_arm
 
 NEAR_M, FAR_M = 0.01, 8.0
 
@@ -88,7 +90,7 @@ def render_frames(scenario: Scenario, monitor: CollisionMonitor, size, capsules:
     k = Intrinsics.from_fov(size[0], size[1], cams.hfov_deg, cams.vfov_deg)
     rng = np.random.default_rng(seed)
     q = home_rad(scenario)
-    with Lab(scenario, gui=False) as lab:
+    with lab_for(scenario, gui=False) as lab:
         lab.set_joint_positions(q)
         if capsules:
             draw_capsule_arm(lab, monitor, q)
@@ -114,10 +116,10 @@ def trajectory(scenario: Scenario) -> np.ndarray:
     return np.vstack([parts[0]] + [p[1:] for p in parts[1:]])
 
 
-def run(monitor: CollisionMonitor, frames, traj: np.ndarray, case: str, n: int, period_s: float, horizon_s: float):
+def run(monitor: CollisionMonitor, frames, traj: np.ndarray, case: str, n: int, period_s: float, horizon_s: float,
+        home: np.ndarray):
     dt = 0.001
     ahead = int(round(horizon_s / dt))
-    home = home_rad(monitor.scenario)
     history = np.column_stack([np.arange(len(traj)) * dt, traj])
     stage = {s: [] for s in STAGES + ("total",)}
     counts, stops = [], 0
@@ -146,18 +148,17 @@ def measured_stop_latency(runs: int = 5) -> list[float]:
     the arm's path to the arm at rest: sim D435s, the monitor as the driver's stop condition,
     the box braking. One value per run (objects at different points of the path)."""
     from drivers.config import FaultConfig, scenario_from_dict
-    from drivers.factory import make_cameras
-    from drivers.sim_arm import SimArmDriver
+    from drivers.registry import make_cameras
     from hil.execution.guard import MonitorGuard
     from hil.planning.timing import time_segment
 
     out = []
     for k in range(runs):
         sc = scenario_from_dict({"seed": 3 + k, "cameras": {"backend": "sim"}})
-        drv = SimArmDriver(sc)
+        drv = sim_arm(sc)
         try:
             cams = make_cameras(sc, drv)
-            guard = MonitorGuard(CollisionMonitor(sc), cams, sc.cameras.fps, sc.monitor.horizon_s)
+            guard = MonitorGuard(monitor_for(sc), cams, sc.cameras.fps, sc.monitor.horizon_s)
             home = drv.read_state().q
             q1 = home.copy()
             q1[0] += 0.9
@@ -193,7 +194,7 @@ def main(argv=None) -> int:
         o3d.utility.set_max_threads(1)
 
     scenario = Scenario()
-    monitor = CollisionMonitor(scenario)
+    monitor = monitor_for(scenario)
     traj = trajectory(scenario)
     period = 1.0 / scenario.cameras.fps
     print(f"machine: {machine()}")
@@ -206,7 +207,8 @@ def main(argv=None) -> int:
     for size in ((212, 120), (424, 240)):
         frames = render_frames(scenario, monitor, size, args.capsules, args.seed)
         for case in ("clear", "moving"):
-            results[(size, case)] = run(monitor, frames, traj, case, args.updates, period, scenario.monitor.horizon_s)
+            results[(size, case)] = run(monitor, frames, traj, case, args.updates, period, scenario.monitor.horizon_s,
+                                        home_rad(scenario))
 
     cols = STAGES + ("total",)
     print()

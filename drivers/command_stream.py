@@ -27,7 +27,7 @@ Units: rad, rad/s, rad/s^2, rad/s^3, s; ticks are box cycles (1 ms, the state's 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -90,7 +90,7 @@ def brake_profile(q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, limits, dt: fl
     inp.target_velocity, inp.target_acceleration = [0.0] * 7, [0.0] * 7
     inp.max_velocity, inp.max_acceleration = list(limits.dq_max), list(limits.ddq_max)
     inp.max_jerk = list(limits.dddq_max)
-    rows = []
+    rows: list[list[float]] = []
     res = Result.Working
     while res == Result.Working and len(rows) < 20000:
         res = otg.update(inp, out)
@@ -118,9 +118,9 @@ class CommandStream:
         self.dt = dt
         self.tick0: Optional[int] = None  # the box cycle that executes reference row 0
         self._last: Optional[tuple[int, np.ndarray]] = None  # (state tick answered, command)
-        self._err = None  # (ruckig Trajectory, tick where it starts)
+        self._err: Optional[tuple[Any, int]] = None  # (ruckig Trajectory, tick where it starts)
         self.rejoins = 0  # how many times the stream re-planned after a gap
-        self._otg = None
+        self._otg: Any = None  # ruckig.Ruckig, made on first use
 
     # ------------------------------------------------------------------ helpers
     def ref_at(self, tick: int) -> np.ndarray:

@@ -216,7 +216,7 @@ def _build(cls: type, data: Any, prefix: str, problems: list[str]) -> Any:
             problems.append(_unknown_key(full, key, value, fields))
             continue
         hint = hints[key]
-        if dataclasses.is_dataclass(hint):
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
             kwargs[key] = _build(hint, value, f"{full}.", problems)
         elif hint == _FAULTS:
             if not isinstance(value, (list, tuple)):
@@ -239,7 +239,7 @@ def _override_problem(dotted: str, value: Any) -> Optional[str]:
     cls: Any = Scenario
     for i, part in enumerate(parts):
         here = ".".join(parts[:i + 1])
-        if not dataclasses.is_dataclass(cls):
+        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
             return (f"--set {dotted}: {'.'.join(parts[:i])} is not a table, "
                     f"so it has no key {part!r}")
         fields = {f.name for f in dataclasses.fields(cls)}
@@ -304,8 +304,8 @@ def scenario_from_dict(data: dict, overrides: tuple[str, ...] = (), source: str 
     scenario = _build(Scenario, data, "", problems)
     # cross-field checks run too, but none on a key whose own value was bad (the scenario
     # holds its default then): every per-key problem names its key first
-    bad = frozenset(_problem_key(p) for p in problems[n_override:])
-    problems.extend(check_geometry(scenario, bad))
+    bad_keys = frozenset(_problem_key(p) for p in problems[n_override:])
+    problems.extend(check_geometry(scenario, bad_keys))
     if problems:
         raise ConfigError(problems, source)
     return scenario
@@ -345,7 +345,9 @@ def _duplicate_key_problem(path: Path, text: str, exc: tomllib.TOMLDecodeError) 
     if not m or not 1 <= int(m.group(1)) <= len(lines):
         return None
     n = int(m.group(1))
-    table, seen, entries = "", {}, {}  # seen: full key -> the line it was first set on
+    table = ""
+    seen: dict[str, int] = {}  # full key -> the line it was first set on
+    entries: dict[str, int] = {}  # [[table]] name -> index of its last entry
     for i, line in enumerate(lines[:n], start=1):
         h, k = _HEADER.match(line), _KEY.match(line)
         if h:
@@ -571,14 +573,14 @@ def check_geometry(s: Scenario, bad: "frozenset[str] | set[str]" = frozenset()) 
 
 
 # ---------------------------------------------------------------------------------------
-# the key table (README)
+# the key table (docs/config-keys.md)
 
 def iter_keys(cls: type = Scenario, prefix: str = "") -> typing.Iterator[tuple[str, str, Any, str, str]]:
     """Yield (key, type, default, unit, meaning) for every leaf key of the schema."""
     hints = _hints(cls)
     for f in dataclasses.fields(cls):
         hint = hints[f.name]
-        if dataclasses.is_dataclass(hint):
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
             yield from iter_keys(hint, f"{prefix}{f.name}.")
         elif hint == tuple[FaultConfig, ...]:
             yield from iter_keys(FaultConfig, f"{prefix}{f.name}[].")
@@ -604,7 +606,7 @@ def _fmt_default(v: Any) -> str:
 
 
 def key_table_markdown() -> str:
-    """The README's table of every config key, generated from the schema."""
+    """The table (docs/config-keys.md) of every config key, generated from the schema."""
     rows = ["| key | type | default | unit | meaning |", "|---|---|---|---|---|"]
     for key, tname, default, unit, doc in iter_keys():
         d = _fmt_default(default)

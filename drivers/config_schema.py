@@ -42,10 +42,24 @@ def _f(default: Any, unit: str, doc: str, lo: Optional[float] = None, hi: Option
 
 
 def _arm_driver_problem(name: str) -> Optional[str]:
-    """Why ``name`` is no arm driver the factory knows (``ARM_DRIVERS``), or None."""
-    if name in ARM_DRIVERS:
-        return None
-    return f"unknown arm driver, allowed: {', '.join(ARM_DRIVERS)}"
+    """Why ``name`` is no installed arm backend (``drivers.registry``), or None."""
+    from drivers.registry import problem
+
+    return problem("arm", name)
+
+
+def _camera_backend_problem(name: str) -> Optional[str]:
+    """Why ``name`` is no installed depth camera backend, nor "none", or None."""
+    from drivers.registry import problem
+
+    return problem("depth_camera", name)
+
+
+def _detector_backend_problem(name: str) -> Optional[str]:
+    """Why ``name`` is no installed detector backend, nor "none", or None."""
+    from drivers.registry import problem
+
+    return problem("detector", name)
 
 
 def _reflex_problem(name: str) -> Optional[str]:
@@ -93,7 +107,7 @@ class HolderConfig:
     gripper: str = _f("straight", "", "gripper part shape: straight, or curved (an L with a 90 deg bend)",
                       choices=("straight", "curved"))
     gripper_length_m: float = _f(0.070, "m", "straight part length (straight gripper)", 0.0, 0.5, lo_open=True)
-    # the curved gripper's defaults: the best design of `hil reachability --gripper-search` (README)
+    # the curved gripper's defaults: the best design of `hil reachability --gripper-search` (docs/reachability.md)
     curved_leg1_m: float = _f(0.150, "m", "curved gripper: leg along the flange axis", 0.0, 0.5, lo_open=True)
     curved_leg2_m: float = _f(0.150, "m", "curved gripper: leg after the 90 deg bend", 0.0, 0.5, lo_open=True)
     curved_bend_deg: float = _f(-135.0, "deg", "curved gripper: direction of the second leg about the flange axis, "
@@ -129,7 +143,8 @@ class RobotConfig:
 
 @dataclass(frozen=True)
 class DriverConfig:
-    arm: str = _f("sim", "", "arm driver by name: sim (in-process emulated box) or franka (pylibfranka)",
+    arm: str = _f("sim", "", "arm driver by name (an entry point of group robotic_ct_hil.arm): sim (in-process "
+                  "emulated box) or franka (pylibfranka)",
                   check=_arm_driver_problem)
     host: str = _f("127.0.0.1", "", "controller box address (franka driver)")
     realtime: str = _f("enforce", "", "franka driver: enforce (a real robot: needs a real-time kernel) or ignore "
@@ -307,8 +322,9 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class CamerasConfig:
-    backend: str = _f("none", "", "depth cameras: sim (rendered from the pybullet lab), realsense (pyrealsense2), "
-                      "or none", choices=("sim", "realsense", "none"))
+    backend: str = _f("none", "", "depth cameras by name (an entry point of group robotic_ct_hil.depth_camera): "
+                      "sim (rendered from the pybullet lab), realsense (pyrealsense2), or none",
+                      check=_camera_backend_problem)
     positions_m: tuple[tuple[float, ...], ...] = _f(((0.9, -0.95, 0.7), (-1.0, -0.95, 0.7)), "m",
         "camera positions in the lab frame, one row per camera", -20.0, 20.0, length=3)
     look_at_m: tuple[tuple[float, ...], ...] = _f(((0.0, -0.45, 0.0), (0.0, -0.45, 0.0)), "m",
@@ -380,8 +396,9 @@ class EmulatorConfig:
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    backend: str = _f("sim", "", "X-ray detector: sim (simulated flat panel at the true holder pose) or none "
-                      "(no images)", choices=("sim", "none"))
+    backend: str = _f("sim", "", "X-ray detector by name (an entry point of group robotic_ct_hil.detector): sim "
+                      "(simulated flat panel at the true holder pose) or none (no images)",
+                      check=_detector_backend_problem)
     binning: int = _f(4, "", "n x n binning of the panel (4: 2880 -> 720 px)", 1, 16)
     photons: float = _f(20000.0, "counts", "sim: expected unattenuated counts per binned pixel (Poisson noise)",
                         1.0, 1e7)
@@ -500,5 +517,5 @@ class Scenario:
         """The holder and the sample together (``holder``, ``sample``)."""
         return Payload(self.holder, self.sample)
 
-#: Arm driver names the factory knows (see drivers.factory).
+#: The arm drivers this project registers itself (``drivers.registry`` finds every installed one).
 ARM_DRIVERS = ("sim", "franka")

@@ -1,6 +1,6 @@
 """The arm driver on pylibfranka: a real Panda / FR3 controller box, or our FCI emulator
 (``sim.fci_server``), over the Franka Control Interface. Same interface, same exceptions and
-flags as the in-process sim driver (``drivers.sim_arm``).
+flags as the in-process sim driver (``sim.sim_arm``).
 
 ``execute`` is libfranka's own pattern: ``start_joint_position_control(JointImpedance)``,
 then a readOnce/writeOnce loop that sends one joint position per 1 ms state. The state's
@@ -31,7 +31,7 @@ import numpy as np
 
 from drivers.base import ArmDriver, ArmState, CollisionBehavior, MotionResult, RobotMode, StopCondition
 from drivers.command_stream import CommandStream, Headroom, box_history, brake_profile, end_state
-from drivers.config import Scenario
+from drivers.config import DriverConfig, RobotConfig, Scenario
 from drivers.errors import (ERROR_NAMES, CommandRejected, CommunicationLost, ConfigurationError, ErrorFlags,
                             MotionAborted, RecoveryFailed, UserStopped)
 from drivers.robot_model import limits_for
@@ -40,7 +40,7 @@ from drivers.trajectory import JointTrajectory
 DT = 0.001
 
 
-def franka_errors(franka) -> tuple[type, ...]:
+def franka_errors(franka) -> tuple[type[Exception], ...]:
     """Every exception pylibfranka raises: its classes are siblings (ControlException,
     CommandException, NetworkException, ... derive from RuntimeError, not from
     FrankaException), so catching FrankaException alone misses most of them."""
@@ -93,19 +93,23 @@ class FrankaArmDriver(ArmDriver):
     """pylibfranka's ``Robot`` behind the ArmDriver interface.
 
     Args:
-        scenario: ``driver.host`` (the box's address), ``driver.realtime`` ("enforce": a
-            real-time kernel is required, as for a real robot; "ignore": for the emulator),
-            ``robot.model`` (limits for braking), ``speed_factor``.
+        driver: the ``[driver]`` section: ``host`` (the box's address), ``realtime``
+            ("enforce": a real-time kernel is required, as for a real robot; "ignore": for
+            the emulator).
+        robot: the ``[robot]`` section: ``model`` (limits for braking).
+        speed_factor: the fraction of the limits the run's trajectories use.
+
+    ``franka_arm`` (backend ``driver.arm = "franka"``) builds one from a scenario.
     """
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, driver: DriverConfig, robot: RobotConfig, speed_factor: float):
         try:
             import pylibfranka as franka
         except ImportError as exc:  # pragma: no cover - a dependency of the project
             raise ConfigurationError(f"driver.arm = 'franka' needs pylibfranka: {exc}") from exc
         self._franka = franka
         self._errors = franka_errors(franka)
-        cfg = scenario.driver
+        cfg = driver
         rt = {"enforce": franka.RealtimeConfig.kEnforce, "ignore": franka.RealtimeConfig.kIgnore}[cfg.realtime]
         own = _sched()
         try:
@@ -127,9 +131,9 @@ class FrankaArmDriver(ArmDriver):
         except franka_errors(franka) as exc:
             raise CommunicationLost(f"controller box at {cfg.host}: {type(exc).__name__}: {exc}") from exc
         self.host = cfg.host
-        box_limits = limits_for(scenario.robot.model)
-        self.limits = box_limits.scaled(max(scenario.speed_factor, 0.1))
-        self.headroom = Headroom.of(box_limits, scenario.speed_factor)
+        box_limits = limits_for(robot.model)
+        self.limits = box_limits.scaled(max(speed_factor, 0.1))
+        self.headroom = Headroom.of(box_limits, speed_factor)
         self._stop = threading.Event()
         self._moving = threading.Event()
         self._events: list[str] = []
@@ -142,6 +146,7 @@ class FrankaArmDriver(ArmDriver):
     def _error(self, exc: Exception, cycle: int, last: Optional[ArmState]) -> Exception:
         """The driver exception for a pylibfranka exception raised during a motion."""
         f = self._franka
+        st: Optional[ArmState]
         try:
             st = arm_state(self.robot.read_once())
         except self._errors:
@@ -215,7 +220,7 @@ class FrankaArmDriver(ArmDriver):
                 if not braking:
                     if reason is None and self._stop.is_set():
                         reason = "stop() called"
-                    if reason is None and stop_condition is not None:
+                    if reason is None and stop_condition is not None and last is not None:  # last: set above
                         reason = stop_condition(last)
                     if reason is not None:  # brake from what the box commands now
                         hist = box_history(s.q_d, s.dq_d, s.ddq_d)
@@ -272,4 +277,9 @@ class FrankaArmDriver(ArmDriver):
         return list(self._events)
 
     def close(self) -> None:
-        self.robot = None
+        self.robot = None  # type: ignore[assignment]  # the connection released: the driver is done
+
+
+def franka_arm(scenario: Scenario) -> FrankaArmDriver:
+    """Backend ``driver.arm = "franka"``: pylibfranka connected to ``driver.host``."""
+    return FrankaArmDriver(scenario.driver, scenario.robot, scenario.speed_factor)

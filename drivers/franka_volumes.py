@@ -56,7 +56,8 @@ _AXES = {"x": np.array([1.0, 0.0, 0.0]), "z": np.array([0.0, 0.0, 1.0])}
 def franka_sc_segments(safety_distance_m: float) -> tuple[tuple[int, np.ndarray, np.ndarray, float, str], ...]:
     """Franka's volumes as (link, p0, p1, radius, name): axis end points (m) in the link frame
     (link 7's 45 deg turn applied), radius plus ``safety_distance_m`` (m)."""
-    out, count = [], {}
+    out: list[tuple[int, np.ndarray, np.ndarray, float, str]] = []
+    count: dict[int, int] = {}
     for v in FRANKA_SC_VOLUMES:
         yaw = SC_FRAME_YAW_RAD.get(v.link, 0.0)
         c, s = math.cos(yaw), math.sin(yaw)

@@ -96,7 +96,7 @@ import math
 import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -300,8 +300,9 @@ def source_fingerprint() -> str:
 def write_cache(path: str = CACHE_PATH) -> tuple[Hull, ...]:
     """Compute the hulls from the meshes and write them to ``path`` (npz); returns them."""
     hulls = compute_hulls()
-    arrays: dict[str, np.ndarray] = {"format": np.array(_FORMAT), "fingerprint": np.array(source_fingerprint()),
-                                     "count": np.array(len(hulls))}
+    # Any, not np.ndarray: savez_compressed's stub types **kwds like its allow_pickle: bool
+    arrays: dict[str, Any] = {"format": np.array(_FORMAT), "fingerprint": np.array(source_fingerprint()),
+                              "count": np.array(len(hulls))}
     for i, h in enumerate(hulls):
         arrays[f"h{i}_link"] = np.array(h.link)
         arrays[f"h{i}_piece"] = np.array(h.piece)

@@ -21,8 +21,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from drivers.config import CamerasConfig
-from drivers.depth_camera import DepthCamera, DepthFrame, Intrinsics
+from drivers.config import CamerasConfig, Scenario
+from drivers.depth_camera import DepthCamera, DepthFrame, Intrinsics, camera_pose_look_at
 from drivers.errors import ConfigurationError
 
 #: The command that installs the SDK's Python bindings.
@@ -173,3 +173,25 @@ def pick_serials(wanted: Sequence[str], count: int) -> list[str]:
             f"cameras.positions_m has {count} camera(s) but {len(found)} RealSense device(s) are connected "
             f"(serials found: {', '.join(found) if found else 'none'})")
     return found[:count]
+
+
+def realsense_cameras(scenario: Scenario, arm: object = None) -> list[RealSenseCamera]:
+    """Backend ``cameras.backend = "realsense"``: one ``RealSenseCamera`` per row of
+    ``cameras.positions_m`` / ``look_at_m`` (named camera0, camera1, ...), on
+    ``cameras.serials`` or the first devices found; ``arm`` is not needed.
+
+    Raises:
+        ConfigurationError: pyrealsense2 missing, too few devices, or a stream refused.
+    """
+    cfg = scenario.cameras
+    poses = [camera_pose_look_at(p, t) for p, t in zip(cfg.positions_m, cfg.look_at_m, strict=True)]
+    serials = pick_serials(cfg.serials, len(poses))
+    cams: list[RealSenseCamera] = []
+    try:
+        for k, (pose, serial) in enumerate(zip(poses, serials, strict=True)):
+            cams.append(RealSenseCamera(f"camera{k}", serial, pose, cfg))
+    except BaseException:
+        for c in cams:
+            c.close()
+        raise
+    return cams

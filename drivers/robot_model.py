@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:  # pragma: no cover
-    from drivers.config import HolderConfig, SampleConfig, Scenario
+    from drivers.config_schema import HolderConfig, SampleConfig, Scenario
 
 #: Joint origins (xyz in m, rpy in rad) of joints 1..7 and of the fixed flange joint.
 JOINT_ORIGINS: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = (
@@ -210,7 +210,7 @@ def holder_capsules(holder: "HolderConfig", sample: "SampleConfig"):
     """Capsules of the holder (gripper part and cylinder) in the flange frame."""
     fr = holder_frames(holder, sample)
     rg = holder.gripper_diameter_m / 2
-    caps = []
+    caps: list[tuple[tuple[float, ...], tuple[float, ...], float]] = []
     if holder.gripper == "straight":
         caps.append(((0.0, 0.0, 0.0), (0.0, 0.0, holder.gripper_length_m), rg))
     else:
@@ -266,7 +266,8 @@ def home_rad(scenario: "Scenario") -> np.ndarray:
 
 
 def kinematic_urdf(scenario: "Scenario") -> str:
-    """A minimal URDF text of the arm with the holder frames, for kinematics (pinocchio).
+    """A minimal URDF text of the arm with the holder frames, for kinematics (pinocchio):
+    ``drivers.urdf.arm_urdf(scenario.robot.model, scenario.payload)``.
 
     Links ``panda_link0`` (the base, root) .. ``panda_link8`` (the flange); revolute joints
     ``panda_joint1..7`` with the ``JOINT_ORIGINS``, axis z, and ``<limit>`` = the official
@@ -278,54 +279,6 @@ def kinematic_urdf(scenario: "Scenario") -> str:
     every arm link has a small placeholder inertial (0.1 kg, 1e-3 kg m^2), not for dynamics.
     Lengths in m, angles in rad, numbers written with full double precision.
     """
-    lim = limits_for(scenario.robot.model)
-    frames = holder_frames(scenario.holder, scenario.sample)
+    from drivers.urdf import arm_urdf  # local: drivers.urdf imports this module
 
-    def num(v: float) -> str:
-        return repr(float(v)) if v != 0.0 else "0"
-
-    def vec(vs) -> str:
-        return " ".join(num(v) for v in vs)
-
-    def rpy_of(r: np.ndarray) -> tuple[float, float, float]:
-        # URDF rpy: R = Rz(yaw) Ry(pitch) Rx(roll); at pitch = +-pi/2 yaw is set to 0
-        if abs(r[2, 0]) < 1.0 - 1e-12:
-            return (math.atan2(r[2, 1], r[2, 2]), math.asin(-r[2, 0]), math.atan2(r[1, 0], r[0, 0]))
-        if r[2, 0] < 0.0:  # pitch +pi/2: R = [[0, s, c], [0, c, -s], [-1, 0, 0]]
-            return (math.atan2(r[0, 1], r[1, 1]), math.pi / 2, 0.0)
-        return (math.atan2(-r[0, 1], r[1, 1]), -math.pi / 2, 0.0)
-
-    def link(name: str, inertial: bool) -> str:
-        if not inertial:
-            return f'  <link name="{name}"/>'
-        return (f'  <link name="{name}">\n'
-                '    <inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="0.1"/>'
-                '<inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/></inertial>\n'
-                '  </link>')
-
-    def origin(xyz, rpy) -> str:
-        return f'<origin xyz="{vec(xyz)}" rpy="{vec(rpy)}"/>'
-
-    out = ['<?xml version="1.0"?>', f'<robot name="panda_ct_{scenario.robot.model}">']
-    out += [link(f"panda_link{k}", True) for k in range(9)]
-    for k in range(7):
-        xyz, rpy = JOINT_ORIGINS[k]
-        out.append(
-            f'  <joint name="panda_joint{k + 1}" type="revolute">\n'
-            f'    <parent link="panda_link{k}"/><child link="panda_link{k + 1}"/>\n'
-            f'    {origin(xyz, rpy)}<axis xyz="0 0 1"/>\n'
-            f'    <limit lower="{num(lim.q_min[k])}" upper="{num(lim.q_max[k])}" '
-            f'velocity="{num(lim.dq_max[k])}" effort="{num(lim.tau_max[k])}"/>\n'
-            '  </joint>')
-    xyz, rpy = JOINT_ORIGINS[7]
-    out.append('  <joint name="panda_joint8" type="fixed">\n'
-               '    <parent link="panda_link7"/><child link="panda_link8"/>\n'
-               f'    {origin(xyz, rpy)}\n  </joint>')
-    for name, key in (("holder_cylinder", "cylinder"), ("sample_centre", "sample_centre")):
-        t = frames[key]
-        out.append(link(name, False))
-        out.append(f'  <joint name="{name}_joint" type="fixed">\n'
-                   f'    <parent link="panda_link8"/><child link="{name}"/>\n'
-                   f'    {origin(t[:3, 3], rpy_of(t[:3, :3]))}\n  </joint>')
-    out.append("</robot>")
-    return "\n".join(out) + "\n"
+    return arm_urdf(scenario.robot.model, scenario.payload)

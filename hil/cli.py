@@ -120,7 +120,7 @@ def _load(args: argparse.Namespace) -> Scenario:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from drivers.factory import make_arm
+    from drivers.registry import make_arm
     from hil.execution.demo import run_demo
 
     scenario = _load(args)
@@ -184,12 +184,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _execute_run(scenario: Scenario, run_dir: Path, resume: bool = False):
     """Plan (or load the cached plan), execute the acquisition into ``run_dir`` and write its
     report; the RunSummary, or None if the run stopped (the report is written either way)."""
-    from drivers.factory import make_arm
     from hil.execution.acquisition import Acquisition, RunError
-    from hil.imaging.projections import imaging
     from hil.planning.plan_store import PlanFileError, load_plan_file, save_plan_file
     from hil.planning.planner import plan_acquisition
     from hil.reporting.results import write_run_report
+    from hil.wiring import run_devices
 
     print(f"scenario {scenario.name!r}: {scenario.trajectory.kind} trajectory, {scenario.holder.gripper} gripper, "
           f"driver {scenario.driver.arm}, run directory {run_dir}")
@@ -221,45 +220,30 @@ def _execute_run(scenario: Scenario, run_dir: Path, resume: bool = False):
               f"(unreachable_ik: no collision-free arm configuration views the sample; unreachable_path: no "
               f"collision-free path, e.g. from a home pose in collision); nothing executed", file=sys.stderr)
         return None
-    with make_arm(scenario) as arm:
-        guard = _make_guard(scenario, arm)
-        try:
-            with imaging(scenario, arm, run_dir) as (detector, pool):
-                summary = Acquisition(scenario, plan, arm, run_dir, guard=guard, detector=detector,
-                                      pool=pool).run(resume=resume)
-        except RunError as exc:
-            if exc.exit_code == 2:
-                raise UsageError(str(exc)) from None
-            print(f"run stopped: {exc}", file=sys.stderr)
-            write_run_report(run_dir, scenario, plan)
-            return None
-        finally:
-            log = arm.event_log()
-            if log:
-                with open(run_dir / "box.log", "a") as f:
-                    f.write("\n".join(log) + "\n")
+    box_log: list[str] = []
+    try:
+        with run_devices(scenario, run_dir) as dev:
+            try:
+                summary = Acquisition(scenario, plan, dev.arm, run_dir, guard=dev.guard, detector=dev.detector,
+                                      pool=dev.pool).run(resume=resume)
+            finally:
+                box_log = dev.arm.event_log()
+    except RunError as exc:  # the devices are closed (the calibration pool drained): report what was done
+        if exc.exit_code == 2:
+            raise UsageError(str(exc)) from None
+        print(f"run stopped: {exc}", file=sys.stderr)
+        write_run_report(run_dir, scenario, plan)
+        return None
+    finally:
+        if box_log:
+            with open(run_dir / "box.log", "a") as f:
+                f.write("\n".join(box_log) + "\n")
     text = write_run_report(run_dir, scenario, plan)
     print("\n" + text)
     print(f"executed {summary.executed}/{summary.planned} planned way-points, {summary.failed} failed, "
           f"{summary.reflexes} reflex(es); wrote {run_dir}/ (journal.jsonl, plan.json, report.txt, stats.csv, "
           f"coverage.png, box.log)")
     return summary
-
-
-def _make_guard(scenario: Scenario, arm):
-    """The collision monitor over the configured depth cameras, or None (no cameras, or
-    monitor.enabled = false)."""
-    if not scenario.monitor.enabled or scenario.cameras.backend == "none":
-        print("collision monitor: off" + ("" if scenario.monitor.enabled else " (monitor.enabled = false)"))
-        return None
-    from drivers.factory import make_cameras
-    from hil.execution.guard import MonitorGuard
-    from safety.monitor import CollisionMonitor
-
-    cams = make_cameras(scenario, arm)
-    print(f"collision monitor: on, {len(cams)} {scenario.cameras.backend} camera(s) at {scenario.cameras.fps:g} fps, "
-          f"safety distance {scenario.monitor.safety_distance_m} m")
-    return MonitorGuard(CollisionMonitor(scenario), cams, scenario.cameras.fps, scenario.monitor.horizon_s)
 
 
 def _cmd_report(args: argparse.Namespace) -> int:

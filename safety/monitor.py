@@ -57,15 +57,18 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence, Union
+from typing import TYPE_CHECKING, Any, Callable, Optional, Sequence, Union, cast
 
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from drivers.config import Scenario
+from drivers.config import CamerasConfig, LabConfig, MonitorConfig, Payload, Scenario
 from drivers.lab_geometry import static_boxes
 from safety.self_filter import RobotBody, SelfFilter, segment_distances
+
+if TYPE_CHECKING:
+    from typing_extensions import Buffer  # numpy's stubs declare ndarray.__buffer__ only for Python >= 3.12
 
 #: Stage names of ``MonitorDecision.stage_ms``, in pipeline order ("total" is the whole update).
 STAGES = ("freshness", "cloud", "static", "self", "fuse", "check", "cluster")
@@ -186,9 +189,10 @@ class CollisionMonitor:
     """The point-cloud collision monitor of one scenario.
 
     Args:
-        scenario: ``monitor`` gives every threshold, ``cameras`` the depth range and the
-            number of cameras expected, ``lab`` the static boxes and the robot base, ``holder``
-            and ``sample`` the holder capsules.
+        monitor: every threshold.
+        cameras: the depth range and the number of cameras expected.
+        lab: the static boxes and the robot base.
+        payload: the holder and sample (the holder capsules).
         expected_cameras: camera names that must each deliver a frame, or their number
             (default: one per row of ``cameras.positions_m``).
         min_valid_fraction: a frame with a smaller fraction of valid pixels is blind (a
@@ -202,16 +206,17 @@ class CollisionMonitor:
         check_base: also flag points near the fixed base (link 0); default False.
     """
 
-    def __init__(self, scenario: Scenario, *, expected_cameras: Union[int, Sequence[str], None] = None,
+    def __init__(self, monitor: MonitorConfig, cameras: CamerasConfig, lab: LabConfig, payload: Payload, *,
+                 expected_cameras: Union[int, Sequence[str], None] = None,
                  min_valid_fraction: float = 0.05, clear_margin_m: float = 0.05,
                  lookahead_step_m: Optional[float] = None, state_tolerance_s: float = 0.02,
                  self_filter: Optional[SelfFilter] = None, check_base: bool = False) -> None:
-        self.scenario = scenario
-        self.config = cfg = scenario.monitor
-        self.body = RobotBody(scenario) if self_filter is None else self_filter.body
+        self.config = cfg = monitor
+        self.cameras, self.lab, self.payload = cameras, lab, payload
+        self.body = RobotBody(lab, payload) if self_filter is None else self_filter.body
         self.self_filter = self_filter or SelfFilter(self.body, cfg.self_filter_offset_m, cfg.self_filter_scale)
         if expected_cameras is None:
-            expected_cameras = len(scenario.cameras.positions_m)
+            expected_cameras = len(cameras.positions_m)
         if isinstance(expected_cameras, int):
             self.expected_names: tuple[str, ...] = ()
             self.expected_count = expected_cameras
@@ -226,12 +231,12 @@ class CollisionMonitor:
         self.state_tolerance_s = float(state_tolerance_s)
         self.ws_min = np.asarray(cfg.workspace_min_m, dtype=float)
         self.ws_max = np.asarray(cfg.workspace_max_m, dtype=float)
-        self.max_range_m = float(scenario.cameras.max_range_m)
-        self.min_range_m = float(scenario.cameras.min_range_m)
+        self.max_range_m = float(cameras.max_range_m)
+        self.min_range_m = float(cameras.min_range_m)
         self.check_mask = np.ones(len(self.body.links), dtype=bool) if check_base else self.body.links != 0
         # static boxes that can matter: those whose margin-inflated box meets the workspace
         lo, hi = [], []
-        for b in static_boxes(scenario.lab):
+        for b in static_boxes(lab):
             c, h = np.asarray(b.centre_m, float), np.asarray(b.size_m, float) / 2
             if np.all(c + h + cfg.static_margin_m >= self.ws_min) and np.all(c - h - cfg.static_margin_m <= self.ws_max):
                 lo.append(c - h)
@@ -416,7 +421,7 @@ class CollisionMonitor:
             intr = self._intrinsics[key] = o3d.camera.PinholeCameraIntrinsic(*key)
         extrinsic = np.linalg.inv(np.asarray(f.pose, dtype=np.float64))
         pcd = o3d.geometry.PointCloud.create_from_depth_image(
-            o3d.geometry.Image(np.ascontiguousarray(depth)), intr, extrinsic, depth_scale=1.0,
+            o3d.geometry.Image(cast("Buffer", np.ascontiguousarray(depth))), intr, extrinsic, depth_scale=1.0,
             depth_trunc=self.max_range_m, stride=1, project_valid_depth_only=True)
         return np.asarray(pcd.points)
 
@@ -534,7 +539,7 @@ class CollisionMonitor:
             colours[i[d < 1e-9]] = (1.0, 0.0, 0.0)
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud))
         pcd.colors = o3d.utility.Vector3dVector(colours)
-        if not o3d.io.write_point_cloud(str(ply), pcd, write_ascii=False):
+        if not o3d.io.write_point_cloud(ply, pcd, write_ascii=False):
             raise OSError(f"could not write {ply}")
 
         fig = Figure(figsize=(10, 5), dpi=100)
@@ -559,3 +564,9 @@ class CollisionMonitor:
         fig.suptitle((decision.summary() if decision.stop else "clear")[:140], fontsize=8)
         fig.savefig(str(png))
         return ply, png
+
+
+def monitor_for(scenario: Scenario, **kwargs: Any) -> CollisionMonitor:
+    """The ``CollisionMonitor`` of a whole scenario: its ``monitor``, ``cameras``, ``lab`` and
+    ``payload``; ``kwargs`` are the monitor's keyword-only options."""
+    return CollisionMonitor(scenario.monitor, scenario.cameras, scenario.lab, scenario.payload, **kwargs)

@@ -16,7 +16,7 @@ from typing import Optional
 
 import numpy as np
 
-from drivers.config import Scenario
+from drivers.config import LabConfig, Payload
 from drivers.robot_model import (LINK_CAPSULES, base_transform, forward_kinematics, holder_capsules,
                                  holder_frames)
 
@@ -57,8 +57,8 @@ class RobotBody:
     """The arm's link capsules (links 0..7) and the holder's capsules (link 8) in the lab frame.
 
     Args:
-        scenario: gives the robot base pose (``lab.robot_base_xyz_m``, ``robot_base_yaw_deg``)
-            and the holder and sample geometry.
+        lab: gives the robot base pose (``robot_base_xyz_m``, ``robot_base_yaw_deg``).
+        payload: the holder and sample geometry (``Scenario.payload``).
     Attributes:
         base: (4, 4) lab-from-link0 transform.
         local: (n, 2, 3) capsule end points, each in its link's frame (link 8: the flange), m.
@@ -69,9 +69,9 @@ class RobotBody:
             would see the sample as an intruder, and the look-ahead would miss it).
     """
 
-    def __init__(self, scenario: Scenario) -> None:
-        self.scenario = scenario
-        lab = scenario.lab
+    def __init__(self, lab: LabConfig, payload: Payload) -> None:
+        self.lab = lab
+        self.payload = payload
         self.base = base_transform(lab.robot_base_xyz_m, math.radians(lab.robot_base_yaw_deg))
         ends, radii, links = [], [], []
         for k in range(8):
@@ -79,7 +79,7 @@ class RobotBody:
                 ends.append((p0, p1))
                 radii.append(r)
                 links.append(k)
-        for p0, p1, r in holder_capsules(scenario.holder, scenario.sample):
+        for p0, p1, r in holder_capsules(payload.holder, payload.sample):
             ends.append((p0, p1))
             radii.append(r)
             links.append(HOLDER_LINK)
@@ -93,8 +93,8 @@ class RobotBody:
     # ------------------------------------------------------------------ geometry
     def sample_corners_flange(self) -> np.ndarray:
         """(8, 3) corners of the sample box in the flange frame, m."""
-        size = np.asarray(self.scenario.sample.size_m, dtype=float)
-        centre = holder_frames(self.scenario.holder, self.scenario.sample)["sample_centre"]
+        size = np.asarray(self.payload.sample.size_m, dtype=float)
+        centre = holder_frames(self.payload.holder, self.payload.sample)["sample_centre"]
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
         local = signs * size / 2
         return local @ centre[:3, :3].T + centre[:3, 3]

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.config import Scenario
+from drivers.config import LabConfig, Payload, SimConfig
 from drivers.robot_model import JOINT_ORIGINS, base_transform, holder_frames, transform
 
 GRAVITY_M_S2 = 9.81
@@ -60,7 +60,11 @@ def urdf_link_inertials() -> tuple[np.ndarray, np.ndarray]:
         el = link.find("inertial")
         if el is None:
             continue
-        mass = float(el.find("mass").get("value"))
+        mass_el = el.find("mass")
+        value = None if mass_el is None else mass_el.get("value")
+        if value is None:
+            raise ValueError(f"panda.urdf: link {link.get('name')!r} has an <inertial> without <mass value=...>")
+        mass = float(value)
         origin = el.find("origin")
         xyz = np.zeros(3) if origin is None else np.array([float(v) for v in origin.get("xyz", "0 0 0").split()])
         inertial[link.get("name")] = (mass, xyz)
@@ -99,10 +103,10 @@ class ArmErrorModel:
     flange_from_cylinder: np.ndarray
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario) -> "ArmErrorModel":
-        """The seeded error model of ``scenario`` (``sim.*`` error keys, ``scenario.seed``)."""
-        sim = scenario.sim
-        rng = np.random.default_rng([int(scenario.seed), 0xACC])
+    def seeded(cls, sim: SimConfig, lab: LabConfig, payload: Payload, seed: int) -> "ArmErrorModel":
+        """The seeded error model of one simulated arm: the ``[sim]`` section's error sizes, the
+        robot base of the ``[lab]`` section, the payload (holder frames and mass), ``seed``."""
+        rng = np.random.default_rng([int(seed), 0xACC])
         offsets = rng.normal(0.0, sim.joint_offset_std_rad, 7) if sim.joint_offset_std_rad > 0 else np.zeros(7)
         origins = np.array([transform(x, r) for x, r in JOINT_ORIGINS])
         if sim.link_length_std_m > 0:
@@ -113,13 +117,12 @@ class ArmErrorModel:
         mount[:3, :3] = _axis_angle(axis, angle)
         if sim.mount_translation_std_m > 0:
             mount[:3, 3] = rng.normal(0.0, sim.mount_translation_std_m, 3)
-        frames = holder_frames(scenario.holder, scenario.sample)
+        frames = holder_frames(payload.holder, payload.sample)
         cyl = frames["cylinder"]
         link_m, link_c = urdf_link_inertials()
-        payload_com = (cyl @ np.array([0.0, 0.0, scenario.holder.cylinder_height_m / 2, 1.0]))[:3]
-        masses = np.concatenate([link_m, [scenario.holder.mass_kg]])
+        payload_com = (cyl @ np.array([0.0, 0.0, payload.holder.cylinder_height_m / 2, 1.0]))[:3]
+        masses = np.concatenate([link_m, [payload.holder.mass_kg]])
         coms = np.vstack([link_c, payload_com])
-        lab = scenario.lab
         base = base_transform(lab.robot_base_xyz_m, math.radians(lab.robot_base_yaw_deg))
         return cls(offsets, origins, mount, np.asarray(sim.joint_compliance_rad_per_nm, float), masses, coms,
                    base, cyl)

@@ -26,126 +26,59 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from drivers.base import ArmState, CollisionBehavior, FiredFault, RobotMode
-from drivers.config import FaultConfig, Scenario
+from drivers.config import BoxConfig, FaultConfig, Payload, RobotConfig
 from drivers.errors import ERROR_INDEX, NO_ERRORS, CommandRejected, ErrorFlags
-from drivers.robot_model import base_transform, forward_kinematics, home_rad, limits_for
+from drivers.robot_model import forward_kinematics, limits_for
+from sim.box_faults import FaultSchedule, ScheduledFault
+from sim.box_records import DT, CycleLog, MotionOutcome
 from sim.contacts import ContactModel, point_jacobian
 from sim.franka_sc import box_self_collision_model
 
-DT = 1e-3
 CHUNK = 1000  # cycles evaluated together
 
 
-@dataclass(frozen=True)
-class CycleLog:
-    """Per-cycle state, one row per cycle: box time (s), measured q (rad), dq (rad/s),
-    commanded q_c (rad), estimated external torque (Nm), robot mode (RobotMode value)."""
-
-    time_s: np.ndarray
-    q: np.ndarray
-    dq: np.ndarray
-    q_c: np.ndarray
-    tau_ext: np.ndarray
-    mode: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.time_s)
-
-    @staticmethod
-    def empty() -> "CycleLog":
-        z7 = np.zeros((0, 7))
-        return CycleLog(np.zeros(0), z7, z7, z7, z7, np.zeros(0, dtype=np.int8))
-
-    @staticmethod
-    def concat(logs: "list[CycleLog]") -> "CycleLog":
-        logs = [lg for lg in logs if len(lg)]
-        if not logs:
-            return CycleLog.empty()
-        return CycleLog(*(np.concatenate([getattr(lg, f) for lg in logs])
-                          for f in ("time_s", "q", "dq", "q_c", "tau_ext", "mode")))
-
-    def tail(self, n: int) -> "CycleLog":
-        return CycleLog(*(getattr(self, f)[-n:] for f in ("time_s", "q", "dq", "q_c", "tau_ext", "mode")))
-
-
-@dataclass(frozen=True)
-class MotionOutcome:
-    """How a call to ``ControllerBox.stream`` ended.
-
-    status: "running" (more commands expected), "finished" (at rest at the last command,
-    Idle), "stopped" (braked on request, Idle), "aborted" (a check fired; Reflex mode) or
-    "user_stopped". ``errors``/``detail``/``cycle`` describe an abort; ``consumed`` is the
-    number of commands taken from the call; ``tail`` the last cycles of state.
-    """
-
-    status: str
-    consumed: int
-    errors: ErrorFlags = NO_ERRORS
-    cycle: int = -1
-    time_s: float = float("nan")
-    detail: str = ""
-    stop_reason: Optional[str] = None
-    tail: CycleLog = field(default_factory=CycleLog.empty)
-
-
-#: Fault kinds that need a running motion (a control loop) to act. Due while none runs
-#: (idle, braking, automatic error recovery), they act at the first command of the next motion.
-MOTION_KINDS = ("reflex", "lost_commands", "external_force")
-
-
-@dataclass
-class _Fault:
-    spec: FaultConfig
-    index: int  # position in the schedule (the scenario's [[faults]], then injected ones)
-    cycle: int = -1  # absolute cycle the fault acts at, once known
-    due: int = -1  # the cycle it was scheduled for (differs from ``cycle`` once deferred)
-    deferred: bool = False  # due while no motion ran: acts at the next motion's first command
-    done: bool = False
-    started: bool = False  # lost_commands / external_force: some of its cycles have passed
-    fired_cycle: int = -1
-
-    def schedule(self, cycle: int) -> None:
-        self.cycle = self.due = cycle
-
-
-class ControllerBox:
+class ControllerBox(FaultSchedule):
     """The emulated box for one arm.
 
     Args:
-        scenario: the run's scenario (limits, holder, box settings, fault schedule, seed).
+        cfg: the ``[box]`` section (checks, thresholds, contact model, recovery).
+        robot: the ``[robot]`` section (the model's limits, the home configuration).
+        payload: the holder and sample (the box's self-collision model, contacts).
+        base: 4x4 lab-from-link0 pose of the robot base, m.
+        seed: seed of the box's noise (torque estimate).
+        faults: the fault schedule (the scenario's ``[[faults]]``).
         lab: a ``sim.lab.Lab`` for contact torques, or None (no contacts).
-        q0: initial joint positions, rad (default: the scenario's home).
+        q0: initial joint positions, rad (default: the robot's home).
         record: keep the full per-cycle log in memory (``cycle_log``); otherwise only a
             running sha256 of it and the last ``box.log_tail_cycles`` cycles are kept.
     """
 
-    def __init__(self, scenario: Scenario, lab=None, q0: Optional[np.ndarray] = None, record: bool = False):
-        self.scenario = scenario
-        cfg = scenario.box
+    def __init__(self, cfg: BoxConfig, robot: RobotConfig, payload: Payload, base: np.ndarray, seed: int,
+                 faults: Sequence[FaultConfig] = (), lab=None, q0: Optional[np.ndarray] = None, record: bool = False):
         self.cfg = cfg
-        self.limits = limits_for(scenario.robot.model)
-        self.rng = np.random.default_rng(scenario.seed)
-        self.base = base_transform(scenario.lab.robot_base_xyz_m, math.radians(scenario.lab.robot_base_yaw_deg))
+        self.robot = robot
+        self.limits = limits_for(robot.model)
+        self.rng = np.random.default_rng(seed)
+        self.base = np.array(base, dtype=float)
         # the box's own model: Franka's published self-collision volumes and the holder,
         # every radius plus the safety distance (not the planner's capsules)
-        self.self_collision = box_self_collision_model(scenario.holder, scenario.sample, cfg.self_collision_margin_m)
+        self.self_collision = box_self_collision_model(payload.holder, payload.sample, cfg.self_collision_margin_m)
         self.self_collision_enabled = cfg.self_collision_check
         self.lab = lab
-        self.contacts = (ContactModel(lab, scenario.holder, scenario.sample, self.base, cfg.contact_stiffness_n_per_m)
+        self.contacts = (ContactModel(lab, payload.holder, payload.sample, self.base, cfg.contact_stiffness_n_per_m)
                          if lab is not None else None)
         self.contact_enabled = cfg.contact_check and lab is not None
         self.behavior = CollisionBehavior(
             tuple(cfg.lower_torque_nm), tuple(cfg.upper_torque_nm), tuple(cfg.lower_torque_nm),
             tuple(cfg.upper_torque_nm), tuple(cfg.lower_force), tuple(cfg.upper_force),
             tuple(cfg.lower_force), tuple(cfg.upper_force))
-        q0 = home_rad(scenario) if q0 is None else np.asarray(q0, dtype=float)
+        q0 = np.radians(np.array(robot.home_deg, dtype=float)) if q0 is None else np.asarray(q0, dtype=float)
         self.cycle = 0
         self.q_c = q0.copy()  # last command (desired position)
         self.offset = np.zeros(7)  # measured minus commanded position (joint offset faults)
@@ -165,7 +98,7 @@ class ControllerBox:
         self._user_stop_pending = False
         self._lab_events: list[tuple[int, int, str, tuple]] = []  # (cycle, seq, action, args)
         self._event_seq = 0
-        self.faults = [_Fault(f, i) for i, f in enumerate(scenario.faults)]
+        self.faults = [ScheduledFault(f, i) for i, f in enumerate(faults)]
         self.fired: list[FiredFault] = []  # faults that acted in this box's life
         self.restored: list[FiredFault] = []  # faults a killed run's box fired (``restore``)
         #: what the box did, in order: (phase, first cycle, last cycle, motion index); phase is
@@ -180,7 +113,7 @@ class ControllerBox:
         self._log_parts: list[CycleLog] = []
         self._tail = CycleLog.empty()
         self._digest = hashlib.sha256()
-        self.log(f"box up: model {scenario.robot.model}, seed {scenario.seed}, self-collision "
+        self.log(f"box up: model {robot.model}, seed {seed}, self-collision "
                  f"{'on' if self.self_collision_enabled else 'off'} (margin {cfg.self_collision_margin_m} m, "
                  f"look-ahead {cfg.self_collision_lookahead_s} s), contacts {'on' if self.contact_enabled else 'off'}, "
                  f"bridge {cfg.bridge_cycles} cycles")
@@ -248,144 +181,6 @@ class ControllerBox:
     def set_self_collision_check(self, enabled: bool) -> None:
         """Switch the internal self-collision check (for benchmarks and tests)."""
         self.self_collision_enabled = enabled
-
-    def inject(self, fault: FaultConfig) -> None:
-        """Add a fault to the schedule (same semantics as a [[faults]] entry)."""
-        f = _Fault(fault, len(self.faults))
-        if fault.at_s >= 0:
-            f.schedule(int(round(fault.at_s / DT)))
-        elif fault.motion == self.motion_index and self.mode == RobotMode.MOVE:
-            f.schedule(self._motion_cycle(fault.after_s))
-        self.faults.append(f)
-        self._schedule_obstacle(f)
-
-    def _motion_cycle(self, after_s: float) -> int:
-        """The cycle of the command due ``after_s`` into the current motion (at least its first)."""
-        return self._motion_start + max(1, int(round(after_s / DT)))
-
-    # ------------------------------------------------------------------ fault bookkeeping
-    def _fire(self, f: "_Fault", cycle: int, detail: str) -> None:
-        """Mark ``f`` as having acted at ``cycle``; log it there, with its due time if later."""
-        f.done, f.fired_cycle = True, cycle
-        late = f" (due at t={f.due * DT:.3f} s)" if f.due >= 0 and cycle != f.due else ""
-        self._log_at(cycle, f"fault #{f.index} {f.spec.kind}: {detail}{late}")
-        self.fired.append(FiredFault(f.index, f.spec.kind, f.due * DT, cycle * DT, detail))
-
-    def _pass_time(self, first: int, last: int, phase: str) -> np.ndarray:
-        """Act on the faults due in cycles ``first``..``last`` while no motion runs (``phase``:
-        idle, braking or recovery). Joint offsets apply at their cycle; a user stop is pressed
-        there; the motion kinds (``MOTION_KINDS``) are deferred to the next motion's first
-        command. Returns the joint offset of each of those cycles, (last - first + 1, 7)."""
-        rows = np.tile(self.offset, (max(last - first + 1, 0), 1))
-        for f in self.faults:
-            if f.done or f.deferred or f.cycle < 0 or f.cycle > last:
-                continue
-            at = max(f.cycle, first)
-            k = f.spec.kind
-            if k == "joint_offset":
-                self.offset[f.spec.joint - 1] += f.spec.offset_rad
-                rows[at - first:, f.spec.joint - 1] += f.spec.offset_rad
-                self._fire(f, at, f"joint {f.spec.joint} offset {f.spec.offset_rad:+.4f} rad (during {phase})")
-            elif k == "user_stop":
-                until = at + int(round(f.spec.duration_s / DT))
-                self._user_stop_until = max(self._user_stop_until, until)
-                self._user_stop_pending = True
-                self._fire(f, at, f"user stop pressed for {f.spec.duration_s:g} s (during {phase})")
-            elif k in MOTION_KINDS:
-                f.deferred = True
-                self._log_at(at, f"fault #{f.index} {k} due during {phase}: no motion is running, it acts at "
-                                 f"the first command of the next motion")
-        return rows
-
-    def _settle_user_stop(self) -> None:
-        """After a non-motion phase: a user stop pressed in it holds the arm until released."""
-        if not self._user_stop_pending:
-            return
-        self._user_stop_pending = False
-        if self._user_stop_until > self.cycle:
-            self.mode = RobotMode.USER_STOPPED
-            self.log(f"UserStopped until t={self._user_stop_until * DT:.3f} s")
-        else:
-            self._log_at(self._user_stop_until, "user stop released")
-
-    def restore(self, time_s: float, motions: int, fired: list[FiredFault]) -> None:
-        """Continue a killed run's box (``--resume``): the clock at ``time_s``, ``motions``
-        motions already started, and the faults in ``fired`` (by index) already acted, so none
-        acts twice; joint offsets that fired stay applied and obstacles that appeared are back
-        as they would be now. Only before the first motion of this box."""
-        if self.motion_index >= 0 or self.mode != RobotMode.IDLE:
-            raise CommandRejected("restore after a motion", self.mode.name, self.errors)
-        self.cycle = max(self.cycle, int(round(time_s / DT)))
-        self.motion_index = motions - 1
-        by_index = {f.index: f for f in self.faults}
-        for rec in fired:
-            f = by_index.get(rec.index)
-            if f is None or f.spec.kind != rec.kind:
-                raise ValueError(f"fault #{rec.index} ({rec.kind}) is not in this box's schedule")
-            if f.spec.kind == "obstacle" and f.cycle < 0:
-                f.schedule(int(round(rec.fired_s / DT)))  # comes back where it would be now
-                self._schedule_obstacle(f)
-            f.done, f.fired_cycle = True, int(round(rec.fired_s / DT))
-            if f.spec.kind == "joint_offset":
-                self.offset[f.spec.joint - 1] += f.spec.offset_rad
-            self.restored.append(rec)
-        self.log(f"restored: clock t={self.time_s:.3f} s, {motions} motion(s) done, "
-                 f"{len(fired)} fault(s) already fired: {sorted(r.index for r in fired)}")
-        self._pass_time(self.cycle, self.cycle, "idle")
-
-    # ------------------------------------------------------------------ lab events
-    def _schedule_obstacle(self, f: "_Fault") -> None:
-        """Turn an obstacle fault with a known trigger cycle into lab events: it appears,
-        moves every 10 cycles with its velocity for ``move_s`` (then stays where it got to),
-        and leaves after its duration (0: stays)."""
-        if f.spec.kind != "obstacle" or f.cycle < 0 or f.done:
-            return
-        f.done = True
-        if self.lab is None:
-            self.log("fault: obstacle ignored (no lab)")
-            return
-        sp = f.spec
-        name = f"intruder{self._event_seq}"
-        self._add_event(f.cycle, "add", (name, sp.shape, sp.size_m, sp.position_m))
-        span = int(round(sp.duration_s / DT)) if sp.duration_s > 0 else 0
-        if any(sp.velocity_m_s):
-            moving = span if span > 0 else int(round(10.0 / DT))  # a moving obstacle without end: 10 s
-            if sp.move_s > 0:
-                moving = min(moving, int(round(sp.move_s / DT)))
-            for k in list(range(10, moving, 10)) + [moving]:
-                pos = tuple(np.add(sp.position_m, np.multiply(sp.velocity_m_s, k * DT)))
-                self._add_event(f.cycle + k, "move", (name, pos))
-        if span > 0:
-            self._add_event(f.cycle + span, "remove", (name,))
-
-    def _add_event(self, cycle: int, action: str, args: tuple) -> None:
-        self._lab_events.append((cycle, self._event_seq, action, args))
-        self._event_seq += 1
-        self._lab_events.sort()
-
-    def _next_event_cycle(self) -> int:
-        return self._lab_events[0][0] if self._lab_events else 1 << 62
-
-    def _apply_lab_events(self, upto_cycle: int) -> None:
-        """Carry out every lab event due at or before ``upto_cycle``."""
-        while self._lab_events and self._lab_events[0][0] <= upto_cycle:
-            cycle, _, action, args = self._lab_events.pop(0)
-            name = args[0]
-            if action == "add":
-                _, shape, size, pos = args
-                if shape == "box":
-                    self.lab.add_box(name, tuple(0.5 * np.asarray(size)), tuple(pos))
-                else:
-                    self.lab.add_cylinder(name, size[0] / 2, size[1], tuple(pos))
-                self.events.append(f"[t={cycle * DT:9.3f} s] fault: obstacle {name} ({shape} {list(size)} m) "
-                                   f"appears at {np.round(pos, 3).tolist()} m")
-            elif action == "move":
-                if name in self.lab.obstacles:
-                    self.lab.move_body(name, tuple(args[1]))
-            elif action == "remove":
-                if name in self.lab.obstacles:
-                    self.lab.remove_body(name)
-                    self.events.append(f"[t={cycle * DT:9.3f} s] fault: obstacle {name} removed")
 
     # ------------------------------------------------------------------ idle time
     def idle(self, duration_s: float) -> None:
@@ -504,7 +299,7 @@ class ControllerBox:
         # known (a fault after the first failing cycle has not happened yet)
         offsets = np.tile(self.offset, (n, 1))
         forces: list[tuple[int, int, int, np.ndarray]] = []  # (first row, end row, link, force)
-        touched: list[tuple[_Fault, int, int]] = []  # (fault, first row, end row)
+        touched: list[tuple[ScheduledFault, int, int]] = []  # (fault, first row, end row)
         for f in self.faults:
             if f.done or f.deferred or f.cycle < 0 or f.cycle >= c0 + n:
                 continue
@@ -617,13 +412,13 @@ class ControllerBox:
         # external torques: contacts with the lab, injected forces, noise
         tau = np.zeros((n, 7))
         wrench = np.zeros((n, 6))
-        if self.contact_enabled and e > 0:
+        if self.contact_enabled and self.contacts is not None and e > 0:  # contact_enabled: contacts exist
             t_c, w_c, touches = self.contacts.scan(meas[:e])
             tau[:e] += t_c
             wrench[:e] += w_c
-        if forces:
+        if forces and e > 0:  # (with e = 0 no force row is before the first event)
             rb = self.base[:3, :3]
-            frames = forward_kinematics(meas[:e], self.base) if e > 0 else None
+            frames = forward_kinematics(meas[:e], self.base)
             for start, end, link, force in forces:
                 for r in range(start, min(end, e)):
                     fr = frames[r]
@@ -693,10 +488,10 @@ class ControllerBox:
                 self._user_stop_until = max(self._user_stop_until, c0 + r + int(round(f.spec.duration_s / DT)))
         if stop_row >= 0:
             self._end_motion()
-            nb = self._brake(RobotMode.MOVE)
+            n_brake = self._brake(RobotMode.MOVE)
             self.mode = RobotMode.IDLE
             self.log(f"Idle: motion {self.motion_index} stopped by the stop condition ({stop_reason}); "
-                     f"braked in {nb} cycles")
+                     f"braked in {n_brake} cycles")
             self._settle_user_stop()
             return MotionOutcome("stopped", ncommit, stop_reason=stop_reason, tail=self._tail)
         stops = sorted((r, p, k, d) for r, p, k, d in events if p < 90 and r == e)

@@ -12,7 +12,7 @@ temporary directory holding the generated URDF, so several labs can live in one 
 without sharing any pybullet state.
 
 The arm is pybullet_data's ``franka_panda/panda.urdf`` with the hand and fingers removed,
-the official joint limits of ``limits_for(scenario.robot.model)`` applied (the file's own
+the official joint limits of ``limits_for(robot.model)`` applied (the file's own
 ``<limit>`` values are 0.0698 rad wider), and the holder appended to the flange as fixed
 links of primitive shapes built from ``holder_frames``. The arm links collide as their
 exact convex pieces (``drivers.link_geometry``: the convex hulls of the meshes the URDF
@@ -29,14 +29,14 @@ import os
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from typing import Iterable, Optional, Sequence
+from typing import Any, Iterable, Optional, Sequence, cast
 
 import numpy as np
 import pybullet
 import pybullet_data
 from pybullet_utils.bullet_client import BulletClient
 
-from drivers.config import HolderConfig, SampleConfig, Scenario
+from drivers.config import HolderConfig, LabConfig, Payload, RobotConfig, SampleConfig
 from drivers.lab_geometry import static_boxes
 from drivers.link_geometry import link_hulls, obj_text
 from drivers.robot_model import JointLimits, helix_points, holder_frames, limits_for, rpy_matrix
@@ -167,7 +167,7 @@ def _origin(parent: ET.Element, t: np.ndarray) -> None:
     _sub(parent, "origin", xyz=_fmt3(t[:3, 3]), rpy=_fmt3(_rpy_from_matrix(t[:3, :3])))
 
 
-def _geometry(parent: ET.Element, kind: str, dims: dict[str, float]) -> None:
+def _geometry(parent: ET.Element, kind: str, dims: dict[str, Any]) -> None:  # size: 3 floats, else floats
     g = _sub(parent, "geometry")
     if kind == "box":
         _sub(g, "box", size=_fmt3(dims["size"]))
@@ -267,7 +267,7 @@ def _holder_parts(holder: HolderConfig, sample: SampleConfig) -> list[_Part]:
                     inertia = (inertia[2], inertia[1], inertia[0])
             else:
                 inertia = _box_inertia(p.mass_kg, dims["size"])
-        p.inertia = tuple(max(i, _MIN_INERTIA) for i in inertia)
+        p.inertia = cast("tuple[float, float, float]", tuple(max(i, _MIN_INERTIA) for i in inertia))
     return parts
 
 
@@ -295,39 +295,41 @@ def _append_part(robot: ET.Element, part: _Part) -> None:
     _sub(joint, "child", link=part.name)
 
 
-def build_urdf(scenario: Scenario, path: str) -> None:
-    """Write the arm-with-holder URDF of ``scenario`` to ``path``.
+def build_urdf(robot: RobotConfig, payload: Payload, path: str) -> None:
+    """Write the URDF of the arm (``robot.model``) with its holder and sample to ``path``.
 
     pybullet_data's panda.urdf without hand, fingers and grasp target; joint1..7 limits
-    set to the official ones of ``scenario.robot.model`` (position limits and soft limits,
+    set to the official ones of ``robot.model`` (position limits and soft limits,
     rad; velocity rad/s and effort Nm as well); absolute mesh paths; the arm links'
     collision geometry replaced by their exact convex pieces (``drivers.link_geometry``),
     written as ``panda_link{k}_hull{i}.obj`` into the directory of ``path``; the holder as
     fixed links on panda_link8 (primitive shapes only, frames from ``holder_frames``).
     """
-    limits: JointLimits = limits_for(scenario.robot.model)
+    limits: JointLimits = limits_for(robot.model)
     tree = ET.parse(PANDA_URDF)
-    robot = tree.getroot()
-    robot.set("name", "panda_ct")
+    root = tree.getroot()  # the URDF's <robot> element
+    root.set("name", "panda_ct")
     urdf_dir = os.path.dirname(PANDA_URDF)
 
-    for el in list(robot):
+    for el in list(root):
         if el.tag == "link" and el.get("name") in REMOVED_LINKS:
-            robot.remove(el)
+            root.remove(el)
         elif el.tag == "joint":
             parent, child = el.find("parent"), el.find("child")
             if (parent is not None and parent.get("link") in REMOVED_LINKS) or \
                     (child is not None and child.get("link") in REMOVED_LINKS):
-                robot.remove(el)
+                root.remove(el)
 
     found = set()
-    for joint in robot.iter("joint"):
+    for joint in root.iter("joint"):
         name = joint.get("name")
         if name not in ARM_JOINTS:
             continue
         i = ARM_JOINTS.index(name)
         found.add(name)
         lim = joint.find("limit")
+        if lim is None:  # pragma: no cover - a changed pybullet_data
+            raise RuntimeError(f"{PANDA_URDF}: joint {name} has no <limit>")
         lim.set("lower", _fmt(limits.q_min[i]))
         lim.set("upper", _fmt(limits.q_max[i]))
         lim.set("velocity", _fmt(limits.dq_max[i]))
@@ -339,7 +341,7 @@ def build_urdf(scenario: Scenario, path: str) -> None:
     if found != set(ARM_JOINTS):  # pragma: no cover - a changed pybullet_data
         raise RuntimeError(f"{PANDA_URDF}: joints missing: {sorted(set(ARM_JOINTS) - found)}")
 
-    for mesh in robot.iter("mesh"):
+    for mesh in root.iter("mesh"):
         fn = mesh.get("filename", "")
         if fn.startswith("package://"):
             fn = fn[len("package://"):]
@@ -356,7 +358,7 @@ def build_urdf(scenario: Scenario, path: str) -> None:
     pieces: dict[int, list] = {}
     for h in link_hulls():
         pieces.setdefault(h.link, []).append(h)
-    for link in robot.iter("link"):
+    for link in root.iter("link"):
         name = link.get("name", "")
         if not name.startswith("panda_link") or not name[len("panda_link"):].isdigit():
             continue
@@ -374,8 +376,8 @@ def build_urdf(scenario: Scenario, path: str) -> None:
             geo = _sub(col, "geometry")
             _sub(geo, "mesh", filename=fn)
 
-    for part in _holder_parts(scenario.holder, scenario.sample):
-        _append_part(robot, part)
+    for part in _holder_parts(payload.holder, payload.sample):
+        _append_part(root, part)
     ET.indent(tree)
     tree.write(path, encoding="utf-8", xml_declaration=True)
 
@@ -387,7 +389,7 @@ class Lab:
     """The lab in pybullet: the arm with its holder plus named obstacle bodies.
 
     Attributes:
-        scenario: the scenario it was built from.
+        lab_cfg, robot_cfg, payload: the sections it was built from.
         client: this lab's own ``BulletClient``.
         arm_id: pybullet body id of the arm.
         joint_indices: pybullet joint indices of J1..J7.
@@ -404,16 +406,20 @@ class Lab:
         base_frame: (4, 4) lab-from-link0 transform of the robot base (from pybullet).
     """
 
-    def __init__(self, scenario: Optional[Scenario] = None, gui: Optional[bool] = None) -> None:
-        """Build the lab of ``scenario`` (default: ``Scenario()``).
+    def __init__(self, lab: Optional[LabConfig] = None, robot: Optional[RobotConfig] = None,
+                 payload: Optional[Payload] = None, gui: bool = False) -> None:
+        """Build the lab (defaults: the schema's defaults).
 
         Args:
-            scenario: the scenario (lab geometry, holder, sample, robot model).
-            gui: True opens the pybullet GUI, False forces DIRECT; None (default) uses
-                ``scenario.sim.gui``.
+            lab: the ``[lab]`` section (table, housings, hutch, robot base).
+            robot: the ``[robot]`` section (the model's joint limits, the home configuration).
+            payload: the holder and sample on the flange.
+            gui: True opens the pybullet GUI, False (default) runs DIRECT.
         """
-        self.scenario = scenario if scenario is not None else Scenario()
-        use_gui = self.scenario.sim.gui if gui is None else bool(gui)
+        self.lab_cfg = lab if lab is not None else LabConfig()
+        self.robot_cfg = robot if robot is not None else RobotConfig()
+        self.payload = payload if payload is not None else Payload()
+        use_gui = bool(gui)
         self._closed = True
         self._tmp = tempfile.TemporaryDirectory(prefix="hil_lab_")
         self.client = BulletClient(connection_mode=pybullet.GUI if use_gui else pybullet.DIRECT)
@@ -425,9 +431,9 @@ class Lab:
         if use_gui:
             c.configureDebugVisualizer(c.COV_ENABLE_RENDERING, 0)
 
-        lab = self.scenario.lab
+        lab = self.lab_cfg
         self.urdf_path = os.path.join(self._tmp.name, "panda_ct.urdf")
-        build_urdf(self.scenario, self.urdf_path)
+        build_urdf(self.robot_cfg, self.payload, self.urdf_path)
         yaw = math.radians(lab.robot_base_yaw_deg)
         self.arm_id: int = c.loadURDF(self.urdf_path, basePosition=list(lab.robot_base_xyz_m),
                                       baseOrientation=c.getQuaternionFromEuler((0.0, 0.0, yaw)),
@@ -466,7 +472,7 @@ class Lab:
             c.configureDebugVisualizer(c.COV_ENABLE_RENDERING, 1)
             c.resetDebugVisualizerCamera(cameraDistance=2.2, cameraYaw=40.0, cameraPitch=-25.0,
                                          cameraTargetPosition=[0.0, -0.2, -0.1])
-        self.set_joint_positions(np.radians(np.asarray(self.scenario.robot.home_deg, dtype=float)))
+        self.set_joint_positions(np.radians(np.asarray(self.robot_cfg.home_deg, dtype=float)))
 
     # ------------------------------------------------------------------ building
     def _base_frame(self) -> np.ndarray:
@@ -489,7 +495,7 @@ class Lab:
 
     def _build_static(self) -> None:
         """The optical table, source and detector housings, hutch floor and walls."""
-        for box in static_boxes(self.scenario.lab):
+        for box in static_boxes(self.lab_cfg):
             colour = "wall" if box.name.startswith("wall") else box.name
             self._static_box(box.name, box.size_m, box.centre_m, colour)
 
@@ -573,7 +579,7 @@ class Lab:
         if self._closed:
             raise RuntimeError("this Lab is closed")
 
-    def set_joint_positions(self, q: Sequence[float]) -> None:
+    def set_joint_positions(self, q: Sequence[float] | np.ndarray) -> None:
         """Set J1..J7 to ``q`` (7,), rad, instantly (zero velocity); no limit check."""
         self._check_open()
         q = np.asarray(q, dtype=float).reshape(-1)

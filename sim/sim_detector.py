@@ -9,7 +9,7 @@ from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
-from drivers.config import Scenario
+from drivers.config import DetectorConfig, LabConfig, Payload
 from drivers.detector import Detector, Exposure
 from sim import phantom
 from sim.spectrum import Spectrum, tube_spectrum
@@ -81,19 +81,18 @@ def path_lengths(geometry: ConeBeamGeometry, solids_lab: Sequence[phantom.Solid]
     return by
 
 
-def scenario_spectrum(scenario: Scenario) -> Optional[Spectrum]:
-    """The source spectrum of ``scenario.detector`` (None: monochromatic)."""
-    d = scenario.detector
+def detector_spectrum(d: DetectorConfig) -> Optional[Spectrum]:
+    """The source spectrum of the ``[detector]`` section (None: monochromatic)."""
     if d.spectrum == "mono":
         return None
     return tube_spectrum(d.kvp, d.filter_al_mm, d.energy_bin_kev)
 
 
-def attenuation_coefficients(scenario: Scenario) -> dict[str, float]:
+def attenuation_coefficients(d: DetectorConfig) -> dict[str, float]:
     """Ground-truth attenuation per material (1/m): monochromatic, the detector's own
     (``phantom.MU_PER_M``); polychromatic, each material's at the spectrum's signal-weighted
     mean energy (the beam before it hardens)."""
-    spec = scenario_spectrum(scenario)
+    spec = detector_spectrum(d)
     return dict(phantom.MU_PER_M) if spec is None else spec.effective_mu_per_m()
 
 
@@ -105,14 +104,15 @@ class SimDetector(Detector):
     """The simulated detector.
 
     Args:
-        scenario: lab geometry (``scenario.lab``), holder and sample.
+        lab: the ``[lab]`` section (source, detector and their distances).
+        payload: the holder and sample (the phantom).
         true_pose_source: called at each exposure; returns the TRUE 4x4 lab-from-cylinder
             pose of the holder (the caller, e.g. the sim arm, knows it; it differs from the
             reported pose by joint offsets, compliance, ...).
         binning: n x n binning of the 2880 x 2880 panel (default 4: the lab's 720 x 720).
         photons: expected unattenuated counts per binned pixel at gain 1.
         gain_amplitude: flat-field gain map range 1 +- this (smooth, seeded).
-        seed: seed of the gain map and of the noise (default ``scenario.seed``). The noise of
+        seed: seed of the gain map and of the noise (the scenario's seed). The noise of
             exposure ``index`` is drawn from ``default_rng([seed, index])``, that of flat field
             ``index`` from ``default_rng([seed, FLAT_STREAM, index])``: reproducible.
         noise: False gives noise-free images (expected counts rounded).
@@ -126,19 +126,19 @@ class SimDetector(Detector):
     ``noise``.
     """
 
-    def __init__(self, scenario: Scenario, true_pose_source: Callable[[], np.ndarray], binning: int = 4,
-                 photons: float = 20000.0, gain_amplitude: float = 0.02, seed: Optional[int] = None,
+    def __init__(self, lab: LabConfig, payload: Payload, true_pose_source: Callable[[], np.ndarray], binning: int = 4,
+                 photons: float = 20000.0, gain_amplitude: float = 0.02, seed: int = 0,
                  noise: bool = True, solids: Optional[Sequence[phantom.Solid]] = None,
                  mu_per_m: Optional[Mapping[str, float]] = None, spectrum: Optional[Spectrum] = None):
         if not photons > 0:
             raise ValueError(f"photons must be > 0, got {photons}")
-        self._geometry = ConeBeamGeometry.from_lab(scenario.lab, binning)
+        self._geometry = ConeBeamGeometry.from_lab(lab, binning)
         self.binning = int(binning)
         self.photons = float(photons)
-        self.seed = int(scenario.seed if seed is None else seed)
+        self.seed = int(seed)
         self.noise = bool(noise)
         self.true_pose_source = true_pose_source
-        self.solids = list(phantom.solids(scenario.holder, scenario.sample) if solids is None else solids)
+        self.solids = list(phantom.solids(payload.holder, payload.sample) if solids is None else solids)
         self.mu_per_m = dict(phantom.MU_PER_M if mu_per_m is None else mu_per_m)
         self.spectrum = spectrum
         missing = {s.material for s in self.solids} - set(self.mu_per_m if spectrum is None else spectrum.mu_per_m)

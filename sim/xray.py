@@ -176,6 +176,8 @@ def expected_counts(path_lengths_by_material: Mapping[str, np.ndarray], mu_per_m
         if line is not None and term.shape != line.shape:
             raise ValueError(f"path lengths of {name!r} have shape {term.shape}, expected {line.shape}")
         line = term if line is None else line + term
+    if line is None:  # not reached: the mapping is not empty (checked above)
+        raise ValueError("path_lengths_by_material is empty: the image shape is unknown")
     counts = float(photons) * np.exp(-line)
     if gain is not None:
         g = np.asarray(gain, dtype=float)

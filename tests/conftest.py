@@ -14,7 +14,7 @@ import pytest
 
 from drivers.config import Scenario
 from hil.common.workers import normal_scheduling
-from sim.lab import Lab
+from sim.backends import lab_for
 
 
 @pytest.fixture(autouse=True)
@@ -25,12 +25,12 @@ def _normal_scheduling_after_the_test():
 
 @pytest.fixture(scope="module")
 def lab():
-    with Lab(Scenario(), gui=False) as lab:
+    with lab_for(Scenario(), gui=False) as lab:
         yield lab
 
 
 @pytest.fixture
 def fresh_lab():
     """A lab of its own for a test that changes the obstacles."""
-    with Lab(Scenario(), gui=False) as lab:
+    with lab_for(Scenario(), gui=False) as lab:
         yield lab

@@ -10,9 +10,10 @@ from typing import Optional
 
 from drivers.config import Scenario, scenario_from_dict
 from drivers.errors import ArmError
-from drivers.sim_arm import SimArmDriver
+from sim.sim_arm import SimArmDriver
+from sim.backends import sim_arm
 from hil.execution.acquisition import Acquisition, RunError, RunSummary
-from hil.execution.journal import read_journal
+from hil.common.journal import read_journal
 
 
 def small_scenario(tmp: Path, faults: list[dict], seed: int = 4, count: int = 6) -> Scenario:
@@ -32,9 +33,14 @@ class KillAtMotion(SimArmDriver):
     """A sim arm whose process "dies" as motion ``kill_at`` (0-based, counted by the box) is
     about to start."""
 
-    def __init__(self, scenario: Scenario, kill_at: int):
-        super().__init__(scenario)
-        self.kill_at = kill_at
+    kill_at: int = -1
+
+    @classmethod
+    def build(cls, scenario: Scenario, kill_at: int) -> "KillAtMotion":
+        arm = sim_arm(scenario, cls=cls)
+        assert isinstance(arm, KillAtMotion)
+        arm.kill_at = kill_at
+        return arm
 
     def execute(self, trajectory, stop_condition=None):
         if self.box.motion_index + 1 == self.kill_at:
@@ -55,7 +61,7 @@ class Outcome:
 def run_session(sc: Scenario, plan, run_dir: Path, out: Outcome, arm: Optional[SimArmDriver] = None,
                 resume: bool = False) -> bool:
     """One session of the run; True when it completed. Clean stops are kept in ``out.stops``."""
-    arm = arm or SimArmDriver(sc)
+    arm = arm or sim_arm(sc)
     try:
         out.summary = Acquisition(sc, plan, arm, run_dir, log=lambda s: None, progress=False).run(resume=resume)
         return out.summary.complete

@@ -22,12 +22,13 @@ import pytest
 from drivers.config import scenario_from_dict
 from drivers.lab_geometry import LabBox
 from drivers.robot_model import base_transform, forward_kinematics, holder_frames, limits_for
-from drivers.sim_arm import SimArmDriver
+from sim.backends import lab_for
+from sim.backends import sim_arm
 from hil.execution.acquisition import Acquisition, recorded_waypoints
-from hil.execution.journal import read_journal
+from hil.common.journal import read_journal
 from hil.planning.plan_store import plan_path
 from hil.planning.planner import chain_segments, plan_acquisition
-from hil.planning.scene import PlanningScene
+from hil.planning.scene import scene_for
 from tests.procs import alive as _alive
 from tests.procs import children as _children
 
@@ -52,13 +53,12 @@ def planned(tmp_path_factory):
 
 
 def test_planned_poses_are_exact_clear_of_the_beam_and_collision_free(planned):
-    from sim.lab import Lab
     from sim.self_collision import SelfCollisionModel
 
     sc, plan = planned
     base = base_transform(sc.lab.robot_base_xyz_m, math.radians(sc.lab.robot_base_yaw_deg))
     centre = holder_frames(sc.holder, sc.sample)["sample_centre"]
-    lab = Lab(sc, gui=False)
+    lab = lab_for(sc, gui=False)
     try:
         length = sc.lab.source_to_isocentre_m + sc.lab.isocentre_to_detector_m
         lab.add_box("beam", (length / 2, sc.planning.beam_size_m[0] / 2, sc.planning.beam_size_m[1] / 2),
@@ -106,7 +106,7 @@ def test_plan_is_cached_and_a_corrupted_file_is_replanned(tmp_path):
 
 def test_unreachable_next_waypoint_is_skipped_i_to_i_plus_2(tmp_path):
     sc = small(tmp_path)
-    scene0 = PlanningScene(sc)
+    scene0 = scene_for(sc)
     home = np.radians(sc.robot.home_deg)
     qa, qc = home, home + np.array([0.4, 0.1, 0, 0.1, 0, 0, 0.2])
     # an obstacle appears where way-point b's arm would be: b is blocked, a -> c stays free
@@ -118,7 +118,7 @@ def test_unreachable_next_waypoint_is_skipped_i_to_i_plus_2(tmp_path):
             if cap.link not in (3, 4, 5):
                 continue
             box = LabBox("intruder", "test", (0.05, 0.05, 0.05), tuple(segs[k].mean(axis=0)))
-            sc_b = PlanningScene(sc, extra_boxes=[box])
+            sc_b = scene_for(sc, extra_boxes=[box])
             if scene0.is_valid(q) and not sc_b.is_valid(q) and sc_b.segment_valid(qa, qc, 0.005):
                 blocked, qb = sc_b, q
                 break
@@ -159,7 +159,7 @@ def test_run_with_reflex_recovers_via_homing_and_resumes_at_the_next_waypoint(tm
     plan = plan_acquisition(sc, progress=False, log=lambda s: None).plan
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    drv = SimArmDriver(sc, record=True)
+    drv = sim_arm(sc, record=True)
     try:
         summary = Acquisition(sc, plan, drv, run_dir, log=lambda s: None, progress=False).run()
         _fd_limits_ok(drv.box.cycle_log)
@@ -285,7 +285,7 @@ def test_camera_error_while_waiting_after_a_monitor_stop_is_journaled_and_fails_
     import types
 
     from hil.execution.acquisition import MonitorStopped, RunError
-    from hil.execution.journal import Journal
+    from hil.common.journal import Journal
 
     sc = scenario_from_dict({"monitor": {"max_wait_s": 1.0, "clear_wait_s": 0.1}})
 
@@ -324,12 +324,11 @@ def test_the_path_home_backs_out_of_the_padding_the_recovery_moved_into(planned,
     may start: the path home then first goes straight back to the stop pose (clear on the exact
     geometry without padding), and plans home from there. A pose that actually collides has
     no path home (NoPath: the run stops)."""
-    from drivers.sim_arm import SimArmDriver
     from hil.execution.acquisition import NoPath
 
     sc, plan = planned
-    scene = PlanningScene(sc)
-    drv = SimArmDriver(sc)
+    scene = scene_for(sc)
+    drv = sim_arm(sc)
     try:
         acq = Acquisition(sc, plan, drv, tmp_path / "run", scene=scene, log=lambda s: None, progress=False)
         rng = np.random.default_rng(11)
@@ -360,7 +359,7 @@ def test_the_path_home_backs_out_of_the_padding_the_recovery_moved_into(planned,
 
 def test_the_way_back_retraces_the_stopped_motion(planned, tmp_path):
     sc, plan = planned
-    acq = Acquisition(sc, plan, None, tmp_path / "run", scene=PlanningScene(sc), log=lambda s: None, progress=False)
+    acq = Acquisition(sc, plan, None, tmp_path / "run", scene=scene_for(sc), log=lambda s: None, progress=False)
     path = np.array([np.zeros(7), np.full(7, 0.1), np.full(7, 0.2), np.full(7, 0.4)])
     assert len(acq._way_back(np.full(7, 0.15))) == 1  # no motion executed yet: only the stop pose
     acq._last_path = path

@@ -21,7 +21,7 @@ import pytest
 
 from hil.common.atomic import FileWriteError, atomic_open, atomic_write_bytes, atomic_write_text
 from hil.cli import DEFAULT_CONFIG, main
-from hil.execution.journal import Journal, read_journal
+from hil.common.journal import Journal, read_journal
 from hil.planning.plan_store import load_plan_file, plan_path
 
 ENOSPC_TEXT = os.strerror(errno.ENOSPC)  # "No space left on device"
@@ -159,10 +159,10 @@ def test_journal_tolerates_a_torn_last_line_with_a_note(tmp_path, caplog):
         j.write("exposure", waypoint=3)
     with open(path, "ab") as f:
         f.write(b'{"type": "exposure", "waypoi')  # a write cut off by a kill or a full disk
-    with caplog.at_level(logging.WARNING, logger="hil.execution.journal"):
+    with caplog.at_level(logging.WARNING, logger="hil.common.journal"):
         recs = read_journal(path)
     assert [r["type"] for r in recs] == ["start", "exposure"]
-    notes = [r.getMessage() for r in caplog.records if r.name == "hil.execution.journal"]
+    notes = [r.getMessage() for r in caplog.records if r.name == "hil.common.journal"]
     assert len(notes) == 1 and str(path) in notes[0] and "last line is incomplete" in notes[0], notes
     with Journal(path) as j:  # appending goes on after it: the torn line is ended first
         j.write("done")

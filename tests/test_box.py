@@ -12,9 +12,10 @@ from drivers.base import CollisionBehavior, RobotMode
 from drivers.config import FaultConfig, Scenario, scenario_from_dict
 from drivers.errors import CommandRejected, MotionAborted, RecoveryFailed, UserStopped
 from drivers.robot_model import JointLimits, limits_for
-from drivers.sim_arm import SimArmDriver
 from hil.planning.timing import time_path, time_segment
 from sim.box import DT, ControllerBox
+from sim.backends import box_for
+from sim.backends import sim_arm
 
 LIM = limits_for("panda")
 HOME = np.radians([0.0, -45.0, 0.0, -135.0, 0.0, 90.0, 45.0])
@@ -56,7 +57,7 @@ def demo_path() -> np.ndarray:
 # valid motions
 
 def test_valid_timed_trajectory_passes_every_check(demo_path):
-    drv = SimArmDriver(scenario(), record=True)
+    drv = sim_arm(scenario(), record=True)
     try:
         res = drv.execute(_traj(demo_path))
         assert res.completed
@@ -84,7 +85,7 @@ def test_command_position_limit():
     q1[0] = LIM.q_max[0] + 0.05
     wide = dataclasses.replace(LIM, q_max=LIM.q_max + 0.1)  # a planner with the URDF's wider limits
     rows = segment(HOME, q1, wide, f=0.3)
-    box = ControllerBox(scenario())
+    box = box_for(scenario())
     out = run(box, rows)
     assert out.status == "aborted"
     assert out.errors.names == ("joint_motion_generator_position_limits_violation",)
@@ -98,7 +99,7 @@ def test_measured_position_limit_from_joint_offset():
     q1[3] = LIM.q_max[3] - 0.01
     s = scenario_from_dict({"seed": 3, "faults": [{"kind": "joint_offset", "joint": 4, "offset_rad": 0.02,
                                                     "motion": 0, "after_s": 0.9}]})
-    box = ControllerBox(s)
+    box = box_for(s)
     rows = segment(HOME, q1, f=0.3)
     out = run(box, np.vstack([rows, np.repeat(rows[-1:], 500, axis=0)]))
     assert out.status == "aborted"
@@ -117,7 +118,7 @@ def test_motion_generator_limits(factors, flag):
     q1 = HOME.copy()
     q1[0] = 2.5  # a long move of joint 1 reaches every limit of its profile
     rows = segment(HOME, q1, loosened(**factors))
-    box = ControllerBox(scenario())
+    box = box_for(scenario())
     out = run(box, rows)
     assert out.status == "aborted"
     assert out.errors.names == (flag,), out.detail
@@ -129,7 +130,7 @@ def test_motion_generator_limits(factors, flag):
 
 
 def test_start_pose():
-    box = ControllerBox(scenario())
+    box = box_for(scenario())
     start = HOME + np.array([0, 0, 0, 0, 0, 0.01, 0])
     rows = segment(start, start + 0.1, f=0.5)
     out = run(box, rows)
@@ -149,7 +150,7 @@ def _self_colliding_target(box: ControllerBox) -> np.ndarray:
 
 
 def test_self_collision():
-    box = ControllerBox(scenario())
+    box = box_for(scenario())
     q1 = _self_colliding_target(box)
     rows = segment(HOME, q1, f=0.5)
     out = run(box, rows)
@@ -159,20 +160,20 @@ def test_self_collision():
     v, a, _ = fd(rows, HOME)
     h = box.cfg.self_collision_lookahead_s
     ext = rows + v * h + 0.5 * a * h * h  # no offsets here: measured = commanded
-    ref = ControllerBox(scenario())
+    ref = box_for(scenario())
     first = next(k for k in range(len(rows)) if ref.self_collision.pair_distances(ext[k]).min() <= 0)
     assert out.consumed == first
 
 
 def test_self_collision_check_off_lets_it_pass():
-    box = ControllerBox(scenario(self_collision_check=False))
+    box = box_for(scenario(self_collision_check=False))
     q1 = _self_colliding_target(box)
     out = run(box, segment(HOME, q1, f=0.5))
     assert out.status == "finished"
 
 
 def test_contact_threshold_stops_before_deep_penetration():
-    drv = SimArmDriver(scenario())
+    drv = sim_arm(scenario())
     try:
         lab = drv.lab
         q1 = HOME.copy()
@@ -199,7 +200,7 @@ def test_contact_threshold_stops_before_deep_penetration():
 def test_external_force_fault_raises_reflex():
     s = scenario_from_dict({"seed": 3, "faults": [{"kind": "external_force", "link": 7, "force_n": [0, 0, -80],
                                                     "motion": 0, "after_s": 0.2, "duration_s": 0.1}]})
-    box = ControllerBox(s)
+    box = box_for(s)
     q1 = HOME + 0.3
     out = run(box, segment(HOME, q1, f=0.3))
     assert out.status == "aborted"
@@ -211,7 +212,7 @@ def test_communication_loss_beyond_bridge():
     bridge = 20
     s = scenario_from_dict({"seed": 3, "box": {"bridge_cycles": bridge},
                             "faults": [{"kind": "lost_commands", "cycles": 40, "motion": 0, "after_s": 0.3}]})
-    box = ControllerBox(s)
+    box = box_for(s)
     out = run(box, segment(HOME, HOME + 0.3, f=0.3))
     assert out.status == "aborted"
     assert out.errors.names == ("communication_constraints_violation",)
@@ -219,7 +220,7 @@ def test_communication_loss_beyond_bridge():
 
 
 def test_short_loss_at_rest_is_bridged():
-    box = ControllerBox(scenario())
+    box = box_for(scenario())
     rows = np.repeat(HOME[None], 200, axis=0)
     missing = np.zeros(200, dtype=bool)
     missing[150:160] = True  # 10 cycles < 20 bridged, within the last 100 cycles
@@ -231,7 +232,7 @@ def test_short_loss_at_rest_is_bridged():
 def test_injected_reflex_and_recovery():
     s = scenario_from_dict({"seed": 3, "faults": [{"kind": "reflex", "reflex": "joint_reflex", "motion": 0,
                                                     "after_s": 0.25}]})
-    drv = SimArmDriver(s, record=True)
+    drv = sim_arm(s, record=True)
     try:
         path = segment(HOME, HOME + 0.4, f=0.5)
         with pytest.raises(MotionAborted) as exc:
@@ -272,7 +273,7 @@ def _fd_from(log):
 def test_recovery_without_error_is_a_noop_and_user_stop_refuses():
     s = scenario_from_dict({"seed": 3, "faults": [{"kind": "user_stop", "motion": 0, "after_s": 0.1,
                                                     "duration_s": 2.0}]})
-    drv = SimArmDriver(s)
+    drv = sim_arm(s)
     try:
         with pytest.raises(UserStopped):
             drv.execute(_traj(segment(HOME, HOME + 0.2, f=0.5)))
@@ -289,7 +290,7 @@ def test_recovery_without_error_is_a_noop_and_user_stop_refuses():
 
 
 def test_stop_condition_brakes_and_reports():
-    box = ControllerBox(scenario(), record=True)
+    box = box_for(scenario(), record=True)
     rows = segment(HOME, HOME + 0.5, f=0.5)
     out = run(box, rows, stop_condition=lambda st: "too far" if st.q[0] > HOME[0] + 0.2 else None)
     assert out.status == "stopped" and out.stop_reason == "too far"
@@ -300,7 +301,7 @@ def test_stop_condition_brakes_and_reports():
 def test_set_collision_behavior_lower_threshold_triggers_reflex():
     s = scenario_from_dict({"seed": 3, "faults": [{"kind": "external_force", "link": 7, "force_n": [0, 0, -8],
                                                     "motion": 0, "after_s": 0.2, "duration_s": 0.1}]})
-    box = ControllerBox(s)
+    box = box_for(s)
     assert run(box, segment(HOME, HOME + 0.3, f=0.3)).status == "finished"  # 8 N is below 20 N
     box.set_collision_behavior(CollisionBehavior.uniform((2.0,) * 7, (3.0,) * 6))
     box.inject(FaultConfig(kind="external_force", link=7, force_n=(0, 0, -8), motion=1, after_s=0.2))
@@ -328,7 +329,7 @@ def _feed(box: ControllerBox, rows: np.ndarray, step_by_step: bool):
 def _scripted_run(seed: int, step_by_step: bool = False) -> tuple[str, list[str]]:
     s = scenario_from_dict({"seed": seed, "faults": [{"kind": "reflex", "reflex": "cartesian_reflex", "motion": 1,
                                                        "after_s": 0.3}]})
-    box = ControllerBox(s)
+    box = box_for(s)
     for target in (HOME + 0.3, HOME - 0.2, HOME + 0.1):
         for _ in range(2):
             out = _feed(box, segment(box.q, target, f=0.7), step_by_step)
@@ -353,8 +354,8 @@ def test_random_valid_full_speed_segments_never_trip_the_box():
     """Ruckig-timed straight segments at the full limits (speed factor 1), clear of
     self-collision along the line, pass every check: the box has no false positives."""
     rng = np.random.default_rng(21)
-    box = ControllerBox(scenario())
-    probe = ControllerBox(scenario())
+    box = box_for(scenario())
+    probe = box_for(scenario())
     done = 0
     while done < 25:
         target = np.clip(box.q + rng.uniform(-1.2, 1.2, 7), LIM.q_min + 0.02, LIM.q_max - 0.02)
@@ -370,7 +371,7 @@ def test_random_valid_full_speed_segments_never_trip_the_box():
 # scheduled faults inside a block (issue 11): every fault acts exactly once, at its own time
 
 def _fault_box(faults, record=False):
-    return ControllerBox(scenario_from_dict({"seed": 3, "faults": faults}), record=record)
+    return box_for(scenario_from_dict({"seed": 3, "faults": faults}), record=record)
 
 
 def _fired(box):

@@ -17,6 +17,7 @@ from drivers.robot_model import (capsule_frame, forward_kinematics, holder_capsu
                                  self_collision_pairs)
 from hil.planning.timing import time_segment
 from sim.box import DT, ControllerBox
+from sim.backends import box_for
 from drivers.franka_volumes import BOX_SELF_COLLISION_PAIRS, FRANKA_SC_VOLUMES
 from sim.franka_sc import (box_capsules, box_self_collision_model,
                            franka_sc_capsules)
@@ -275,7 +276,7 @@ def test_folding_link7_onto_link5_fires_at_the_first_cycle_within_the_safety_dis
     target = _fold_wrist(_q6_at_gap(ref, 2 * MARGIN - 0.002))  # 2 mm inside twice the safety distance
     assert ref.gap(target)[1] == (5, 7)
     rows = time_segment(HOME, target, LIM, 0.5).sample().positions
-    box = ControllerBox(scenario())
+    box = box_for(scenario())
     out = run(box, rows)
     assert out.status == "aborted"
     assert out.errors.names == ("self_collision_avoidance_violation",), out.detail
@@ -286,7 +287,7 @@ def test_folding_link7_onto_link5_fires_at_the_first_cycle_within_the_safety_dis
     assert gaps[first][1] == (5, 7) and gaps[first - 1][0] > 2 * MARGIN
     assert out.consumed == first  # the command of that cycle is the first one refused
     # with the whole motion sent one command at a time the box stops at the same cycle
-    box1 = ControllerBox(scenario())
+    box1 = box_for(scenario())
     box1.start_motion()
     for k, row in enumerate(rows):
         o = box1.stream(row[None], finished=k == len(rows) - 1)
@@ -298,14 +299,14 @@ def test_folding_link7_onto_link5_fires_at_the_first_cycle_within_the_safety_dis
 def test_stopping_just_outside_the_safety_distance_passes(ref):
     target = _fold_wrist(_q6_at_gap(ref, 2 * MARGIN + 0.001))  # 1 mm outside
     rows = time_segment(HOME, target, LIM, 0.5).sample().positions
-    box = ControllerBox(scenario())
+    box = box_for(scenario())
     ext = extrapolated(rows, HOME, box.cfg.self_collision_lookahead_s)
     closest = min(ref.gap(q)[0] for q in ext)
     assert 2 * MARGIN < closest < 2 * MARGIN + 0.0012  # just outside along the whole motion
     out = run(box, rows)
     assert out.status == "finished", out.detail
     # the same motion with a safety distance 1 mm larger is refused
-    out2 = run(ControllerBox(scenario(self_collision_margin_m=MARGIN + 0.001)), rows)
+    out2 = run(box_for(scenario(self_collision_margin_m=MARGIN + 0.001)), rows)
     assert out2.errors.names == ("self_collision_avoidance_violation",)
 
 
@@ -321,7 +322,7 @@ def test_where_the_planner_capsules_overlap_franka_s_volumes_can_be_clear(ref):
     assert p57.min_distance(q1)[0] < -0.005
     assert f57.min_distance(q1)[0] > 0.09
     assert ref.gap(q1)[0] > 2 * MARGIN
-    out = run(ControllerBox(scenario()), time_segment(HOME, q1, LIM, 1.0).sample().positions)
+    out = run(box_for(scenario()), time_segment(HOME, q1, LIM, 1.0).sample().positions)
     assert out.status == "finished", out.detail
 
     q2 = np.array([-0.972, -1.713, -1.319, -3.022, -0.247, 1.876, 2.228])
@@ -331,9 +332,9 @@ def test_where_the_planner_capsules_overlap_franka_s_volumes_can_be_clear(ref):
     assert d_old < -0.01 and pair_old == (1, 5)  # the planner's capsules of links 1 and 5, inflated, overlap
     ext = extrapolated(rows, HOME, SC.box.self_collision_lookahead_s)
     assert min(ref.gap(q)[0] for q in ext) > 2 * MARGIN + 0.02
-    out = run(ControllerBox(scenario()), rows)
+    out = run(box_for(scenario()), rows)
     assert out.status == "finished", out.detail
-    old_box = ControllerBox(scenario())
+    old_box = box_for(scenario())
     old_box.self_collision = old_model  # the box as it was, on the planner's capsules
     out_old = run(old_box, rows)
     assert out_old.errors.names == ("self_collision_avoidance_violation",)

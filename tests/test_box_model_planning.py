@@ -9,10 +9,10 @@ import numpy as np
 from drivers.config import scenario_from_dict
 from drivers.errors import ArmError
 from drivers.robot_model import limits_for
-from drivers.sim_arm import SimArmDriver
+from sim.backends import sim_arm
 from hil.execution.acquisition import Acquisition
 from hil.planning.box_model import BoxModelCheck
-from hil.execution.journal import read_journal
+from hil.common.journal import read_journal
 from hil.planning.planner import plan_acquisition
 from sim.franka_sc import box_self_collision_model
 
@@ -33,7 +33,7 @@ def test_the_planners_box_model_agrees_with_the_box(tmp_path):
     rng = np.random.default_rng(8)
     qs = rng.uniform(LIM.q_min, LIM.q_max, size=(3000, 7))
     for d in (0.0, 0.01, 0.015):
-        mine = BoxModelCheck(sc.lab, sc.holder, sc.sample, d).valid_many(qs)
+        mine = BoxModelCheck(sc.lab, sc.payload, d).valid_many(qs)
         box = box_self_collision_model(sc.holder, sc.sample, d)
         theirs = np.array([box.min_distance(q)[0] > 0 for q in qs])
         assert 0.05 < mine.mean() < 0.995
@@ -42,7 +42,7 @@ def test_the_planners_box_model_agrees_with_the_box(tmp_path):
 
 def _box_self_collision_reflexes(sc, plan, run_dir):
     run_dir.mkdir()
-    drv = SimArmDriver(sc)
+    drv = sim_arm(sc)
     try:
         Acquisition(sc, plan, drv, run_dir, log=lambda s: None, progress=False).run()
     except ArmError:  # a box this strict may trip on the way home too often: the run stops, journaled
@@ -63,7 +63,7 @@ def test_planning_against_the_box_model_avoids_its_reflexes(tmp_path):
     plan1 = plan_acquisition(careful, progress=False, log=lambda s: None).plan
     assert plan1.request_id != plan0.request_id
     assert plan1.planned.sum() <= plan0.planned.sum()  # the extra constraint costs coverage, never adds
-    box = BoxModelCheck(careful.lab, careful.holder, careful.sample, careful.planning.box_model_distance_m)
+    box = BoxModelCheck(careful.lab, careful.payload, careful.planning.box_model_distance_m)
     for piece in plan1.pieces:
         assert box.valid_many(piece.waypoints).all()
     tripped0 = _box_self_collision_reflexes(default, plan0, tmp_path / "run0")

@@ -21,10 +21,11 @@ from drivers.detector import ConeBeamGeometry
 from drivers.robot_model import helix_points, holder_frames, transform
 from hil.imaging.calibration import (HelixCalibrator, ImageError, pose_error, reprojection_error_px,
                              sample_volume_points, to_lab)
-from hil.execution.journal import read_journal
+from hil.common.journal import read_journal
 from hil.imaging.projections import _calibrate_file, read_projection, write_projection
 from sim import phantom
-from sim.arm_accuracy import ArmErrorModel, pose_difference
+from sim.arm_accuracy import pose_difference
+from sim.backends import arm_errors_for
 from sim.sim_detector import SimDetector
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -59,8 +60,8 @@ def test_sphere_shadows_are_centred_on_an_independent_pinhole_projection():
     pose = _tilted(35.0, 20.0, (0.004, -0.006, 0.003))
     spheres = [s for s in phantom.solids(SC.holder, SC.sample) if s.material == "aluminium"]
     # unbinned (2880 x 2880), so that a shadow spans ~10 px and point sampling hardly matters
-    det = SimDetector(SC, lambda: pose, binning=1, noise=False, gain_amplitude=0.0, solids=spheres,
-                      photons=60000.0)
+    det = SimDetector(SC.lab, SC.payload, lambda: pose, binning=1, noise=False, gain_amplitude=0.0, solids=spheres,
+                      photons=60000.0, seed=SC.seed)
     img = det.expose(0.0, pose, 1.0).image.astype(float)
     att = np.log(det.photons) - np.log(np.maximum(img, 1.0))
     centres = to_lab(pose, helix_points(SC.holder))
@@ -85,12 +86,12 @@ def test_sphere_shadows_are_centred_on_an_independent_pinhole_projection():
 
 @pytest.fixture(scope="module")
 def kin_and_qs():
-    from hil.planning.ik import ArmKinematics
+    from hil.planning.ik import kinematics_for
 
     rng = np.random.default_rng(3)
     home = np.radians(SC.robot.home_deg)
     qs = home + rng.uniform(-0.6, 0.6, size=(40, 7))
-    return ArmKinematics(SC), qs
+    return kinematics_for(SC), qs
 
 
 def test_error_free_arm_is_the_nominal_kinematics(kin_and_qs):
@@ -98,14 +99,14 @@ def test_error_free_arm_is_the_nominal_kinematics(kin_and_qs):
     zero = dataclasses.replace(SC, sim=dataclasses.replace(
         SC.sim, joint_offset_std_rad=0.0, link_length_std_m=0.0, mount_rotation_std_rad=0.0,
         mount_translation_std_m=0.0, joint_compliance_rad_per_nm=(0.0,) * 7))
-    m = ArmErrorModel.from_scenario(zero)
+    m = arm_errors_for(zero)
     for q in qs:  # numpy kinematics of the sim against pinocchio's of the application
         assert np.allclose(m.true_cylinder_pose(q), kin.cylinder_pose(q), atol=1e-12)
 
 
 def test_reported_pose_is_off_by_about_a_millimetre_and_a_few_tenths_of_a_degree(kin_and_qs):
     kin, qs = kin_and_qs
-    m = ArmErrorModel.from_scenario(SC)
+    m = arm_errors_for(SC)
     d = np.array([pose_difference(kin.cylinder_pose(q), m.true_cylinder_pose(q)) for q in qs])
     assert 0.4e-3 < np.median(d[:, 0]) < 3e-3, np.median(d[:, 0])
     assert math.radians(0.05) < np.median(d[:, 1]) < math.radians(0.5), math.degrees(np.median(d[:, 1]))
@@ -113,8 +114,8 @@ def test_reported_pose_is_off_by_about_a_millimetre_and_a_few_tenths_of_a_degree
 
 def test_arm_errors_are_seeded_and_compliance_depends_on_the_pose(kin_and_qs):
     kin, qs = kin_and_qs
-    a, b = ArmErrorModel.from_scenario(SC), ArmErrorModel.from_scenario(SC)
-    c = ArmErrorModel.from_scenario(dataclasses.replace(SC, seed=SC.seed + 1))
+    a, b = arm_errors_for(SC), arm_errors_for(SC)
+    c = arm_errors_for(dataclasses.replace(SC, seed=SC.seed + 1))
     assert np.array_equal(a.true_cylinder_pose(qs[0]), b.true_cylinder_pose(qs[0]))
     assert not np.allclose(a.true_cylinder_pose(qs[0]), c.true_cylinder_pose(qs[0]), atol=1e-6)
     sag = np.array([a.true_joint_angles(q) - q - a.joint_offsets_rad for q in qs])
@@ -175,12 +176,12 @@ def test_too_few_visible_spheres_is_reported_failed(calibrator):
     seen = calibrator.expected(pose)
     inside = np.sum((seen[:, 0] > 2) & (seen[:, 0] < g.cols - 3))
     assert 1 <= inside < SC.calibration.min_spheres
-    img = SimDetector(SC, lambda: pose).expose(0.0, pose, 1.0).image
+    img = SimDetector(SC.lab, SC.payload, lambda: pose, seed=SC.seed).expose(0.0, pose, 1.0).image
     res = calibrator.calibrate(img, pose)
     assert not res.ok and "min_spheres" in res.reason and "projects off the detector" in res.reason
     # and a holder without its spheres
     no_helix = [s for s in phantom.solids(SC.holder, SC.sample) if s.material != "aluminium"]
-    img = SimDetector(SC, lambda: POSE0, solids=no_helix).expose(0.0, POSE0, 1.0).image
+    img = SimDetector(SC.lab, SC.payload, lambda: POSE0, solids=no_helix, seed=SC.seed).expose(0.0, POSE0, 1.0).image
     res = calibrator.calibrate(img, POSE0)
     assert not res.ok and res.matched < SC.calibration.min_spheres and "hidden" in res.reason
 
@@ -188,7 +189,7 @@ def test_too_few_visible_spheres_is_reported_failed(calibrator):
 def test_single_image_recovers_a_known_offset(calibrator):
     true = _tilted(50.0, 30.0)
     reported = transform((0.0012, -0.0008, 0.0006), (0.003, -0.004, 0.002)) @ true
-    img = SimDetector(SC, lambda: true, seed=11).expose(0.0, reported, 1.0).image
+    img = SimDetector(SC.lab, SC.payload, lambda: true, seed=11).expose(0.0, reported, 1.0).image
     res = calibrator.calibrate(img, reported)
     assert res.ok, res.reason
     pts = sample_volume_points(SC)
@@ -329,7 +330,7 @@ def test_false_positive_rejection_raises_the_calibrated_count(run):
 def test_screw_heads_are_candidates_and_rejected(calibrator):
     # the steel screw heads look like (big) spheres: segmented, then rejected by the gate
     pose = _tilted(0.0, 90.0)
-    img = SimDetector(SC, lambda: pose, seed=2).expose(0.0, pose, 1.0).image
+    img = SimDetector(SC.lab, SC.payload, lambda: pose, seed=2).expose(0.0, pose, 1.0).image
     steel = [s.transformed(pose) for s in phantom.solids(SC.holder, SC.sample) if s.material == "steel"]
     heads = calibrator.geometry.project_points(np.array([s.params["centre"] for s in steel]))
     res = calibrator.calibrate(img, pose)
@@ -354,7 +355,7 @@ def test_edge_on_views_fail_and_near_edge_on_ones_are_never_silently_wrong(calib
             true = (transform((0, 0, 0), (0.0, math.radians(-tilt), 0.0))
                     @ transform((0, 0, 0), (0.0, 0.0, math.radians(roll))) @ transform((0.0, 0.0, -CENTRE_Z)))
             rep = transform(tuple(rng.normal(0, 0.001, 3)), tuple(rng.normal(0, 0.002, 3))) @ true
-            img = SimDetector(SC, lambda true=true: true, seed=k).expose(0.0, rep, 1.0).image
+            img = SimDetector(SC.lab, SC.payload, lambda true=true: true, seed=k).expose(0.0, rep, 1.0).image
             res = calibrator.calibrate(img, rep)
             err = reprojection_error_px(p, res.pose, true, pts).max()
             outcomes.append((tilt, res.ok, err, res.reason))
@@ -375,7 +376,7 @@ def test_pool_survives_a_killed_worker(tmp_path):
 
     g = ConeBeamGeometry.from_lab(SC.lab, 4)
     poses = [_tilted(40.0 + 5 * k, 10.0 * k) for k in range(6)]
-    names = [write_projection(tmp_path, k, SimDetector(SC, lambda p=p: p, seed=k).expose(0.0, p, 1.0).image, {})
+    names = [write_projection(tmp_path, k, SimDetector(SC.lab, SC.payload, lambda p=p: p, seed=k).expose(0.0, p, 1.0).image, {})
              for k, p in enumerate(poses)]
     log: list[str] = []
     with CalibrationPool(SC, g, tmp_path, log.append) as pool:

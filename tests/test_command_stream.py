@@ -12,6 +12,7 @@ from drivers.config import scenario_from_dict
 from drivers.robot_model import limits_for
 from hil.planning.timing import time_path
 from sim.box import ControllerBox
+from sim.backends import box_for
 
 LIM = limits_for("panda")
 SPEED = 0.5
@@ -32,7 +33,7 @@ def drive(seed: int, smooth: bool, p_late: float = 0.01, max_late: int = 9, stop
     """One motion; with probability ``p_late`` per cycle the client is 1..max_late cycles late
     (those cycles get no command). Returns (box outcome, stream, commands sent per cycle)."""
     rng = np.random.default_rng(seed)
-    box = ControllerBox(scenario_from_dict({"seed": 3}))
+    box = box_for(scenario_from_dict({"seed": 3}))
     ref = reference(box, rng)
     box.start_motion()
     stream = CommandStream(ref, Headroom.of(LIM, SPEED))

@@ -12,7 +12,7 @@ import pytest
 
 from drivers.config import load_scenario
 from drivers.errors import ConfigurationError
-from drivers.factory import ground_truth
+from drivers.registry import ground_truth
 from hil.studies import compare as cmp
 from sim import phantom
 from sim.spectrum import tube_spectrum
@@ -78,14 +78,14 @@ def test_beam_hardening_lowers_the_effective_attenuation_with_thickness():
 
 def test_polychromatic_images_differ_from_monochromatic_only_through_the_object():
     from drivers.robot_model import holder_frames
-    from sim.sim_detector import SimDetector, scenario_spectrum
+    from sim.sim_detector import SimDetector, detector_spectrum
 
     imgs = {}
     for spec in ("mono", "poly"):
         sc = load_scenario(DEFAULT, (f"detector.spectrum='{spec}'", "detector.binning=16", "detector.noise=false"))
         fr = holder_frames(sc.holder, sc.sample)
         pose = np.linalg.inv(np.linalg.inv(fr["cylinder"]) @ fr["sample_centre"])
-        d = SimDetector(sc, lambda: pose, binning=16, noise=False, spectrum=scenario_spectrum(sc))
+        d = SimDetector(sc.lab, sc.payload, lambda: pose, binning=16, noise=False, spectrum=detector_spectrum(sc.detector), seed=sc.seed)
         imgs[spec] = (d.render(pose).astype(float), d.render_flat().astype(float))
     (mono, flat_m), (poly, flat_p) = imgs["mono"], imgs["poly"]
     assert np.array_equal(flat_m, flat_p)

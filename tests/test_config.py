@@ -220,7 +220,7 @@ BAD = [
     ("table-for-faults", '[faults]\nkind = "reflex"', "faults", "{'kind': 'reflex'}", "[[faults]] tables"),
     ("string-for-fault", {"faults": ["reflex"]}, "faults[0]", "'reflex'", "expected a table"),
     ("bad-choice", '[holder]\ngripper = "wavy"', "holder.gripper", "'wavy'", "one of 'straight', 'curved'"),
-    ("unknown-driver", '[driver]\narm = "ur5"', "driver.arm", "'ur5'", "allowed: sim, franka"),
+    ("unknown-driver", '[driver]\narm = "ur5"', "driver.arm", "'ur5'", "allowed: franka, sim"),
     ("unreachable-sample", REACH_LAB, "lab.robot_base_xyz_m", "[0.0, -2.5, -0.4]", "cannot be reached"),
     ("sample-too-tall", "[sample]\nsize_m = [0.031, 0.021, 0.08]", "sample.size_m[2]", "0.08",
      "allowed at most 0.0730 m"),
@@ -341,7 +341,7 @@ motion = 2
     assert len(problems) == 3, problems
     seed, arm, reflex = problems
     assert seed.startswith("seed = -1: ") and "[0, 9223372036854775807]" in seed
-    assert arm.startswith("driver.arm = 'kuka': ") and "allowed: sim, franka" in arm
+    assert arm.startswith("driver.arm = 'kuka': ") and "allowed: franka, sim" in arm
     assert reflex.startswith("faults[0].reflex = 'cartesian_reflx': ") and "did you mean 'cartesian_reflex'" in reflex
     assert "3 problem(s)" in str(exc.value)
 

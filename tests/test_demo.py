@@ -11,7 +11,8 @@ import pytest
 
 from drivers.config import scenario_from_dict
 from drivers.errors import ConfigurationError
-from drivers.factory import make_arm
+from drivers.registry import make_arm
+from drivers.franka_arm import franka_arm
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -45,7 +46,7 @@ def test_unknown_driver_name_is_a_clear_error():
     import dataclasses
     s = scenario_from_dict({})
     bad = dataclasses.replace(s, driver=dataclasses.replace(s.driver, arm="kuka"))
-    with pytest.raises(ConfigurationError, match=r"driver.arm = 'kuka'.*allowed: sim, franka"):
+    with pytest.raises(ConfigurationError, match=r"driver.arm = 'kuka'.*allowed: franka, sim"):
         make_arm(bad)
 
 
@@ -61,7 +62,8 @@ def test_demo_recovers_from_a_reflex_whose_exception_carries_no_log():
     the demo must recover and complete, not crash on ``len(exc.log)``."""
     from drivers.config import load_scenario
     from drivers.errors import MotionAborted
-    from drivers.sim_arm import SimArmDriver
+    from sim.sim_arm import SimArmDriver
+    from sim.backends import sim_arm
     from hil.execution.demo import run_demo
 
     class NoLogArm(SimArmDriver):
@@ -74,7 +76,7 @@ def test_demo_recovers_from_a_reflex_whose_exception_carries_no_log():
     sc = load_scenario(ROOT / "configs" / "default.toml", ("demo.exposure_s=0",))
     assert sc.faults, "the default scenario injects a reflex"
     lines: list[str] = []
-    with NoLogArm(sc) as arm:
+    with sim_arm(sc, cls=NoLogArm) as arm:
         report = run_demo(sc, arm, lines.append)
     assert report.reached == report.segments and len(report.reflexes) == 1, (report, lines)
     rec = next(ln for ln in lines if "recovered" in ln)
@@ -87,7 +89,6 @@ def test_demo_through_the_franka_driver_against_the_emulator(tmp_path):
     import gc
 
     from drivers.config import load_scenario
-    from drivers.franka_arm import FrankaArmDriver
     from hil.execution.demo import run_demo
 
     sys.path.insert(0, str(ROOT / "tests"))
@@ -99,7 +100,7 @@ def test_demo_through_the_franka_driver_against_the_emulator(tmp_path):
                            ("driver.arm='franka'", f"driver.host='{srv.host}'", "driver.realtime='ignore'",
                             "demo.exposure_s=0"))
         lines: list[str] = []
-        arm = FrankaArmDriver(sc)
+        arm = franka_arm(sc)
         try:
             report = run_demo(sc, arm, lines.append)
         finally:

@@ -16,10 +16,12 @@ import pytest
 from drivers.config import CamerasConfig, Scenario
 from drivers.depth_camera import DepthFrame, Intrinsics, camera_pose_look_at
 from drivers.errors import ConfigurationError
-from drivers.factory import make_cameras
+from drivers.registry import make_cameras
 from drivers.robot_model import home_rad, limits_for
-from drivers.sim_depth_camera import SimDepthCamera, camera_seed
+from sim.sim_depth_camera import SimDepthCamera, camera_seed
 from sim.lab import Lab
+from sim.backends import lab_for
+from sim.backends import sim_arm
 
 SCENARIO = Scenario()
 HOME = home_rad(SCENARIO)
@@ -88,13 +90,13 @@ def back_project(depth: np.ndarray, k: Intrinsics, pose: np.ndarray, v: np.ndarr
 @pytest.fixture(scope="module")
 def lab():
     """A lab whose obstacles no test changes."""
-    with Lab(SCENARIO, gui=False) as lab:
+    with lab_for(SCENARIO, gui=False) as lab:
         yield lab
 
 
 @pytest.fixture
 def fresh_lab():
-    with Lab(SCENARIO, gui=False) as lab:
+    with lab_for(SCENARIO, gui=False) as lab:
         yield lab
 
 
@@ -420,9 +422,8 @@ def test_make_cameras_none_and_unknown_backends():
 
 
 def test_make_cameras_builds_two_sim_cameras_from_the_default_positions():
-    from drivers.sim_arm import SimArmDriver
     scen = dataclasses.replace(SCENARIO, cameras=cfg(backend="sim"))
-    arm = SimArmDriver(scen)
+    arm = sim_arm(scen)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the defaults may sit outside the hutch (tested below)
@@ -445,10 +446,9 @@ def test_make_cameras_builds_two_sim_cameras_from_the_default_positions():
 
 
 def test_make_cameras_warns_about_a_sim_camera_outside_the_hutch():
-    from drivers.sim_arm import SimArmDriver
     scen = dataclasses.replace(SCENARIO, cameras=cfg(backend="sim", positions_m=((0.9, -0.95, 0.6), (0.9, -1.1, 0.6)),
                                                      look_at_m=((0.0, -0.45, 0.0), (0.0, -0.45, 0.0))))
-    arm = SimArmDriver(scen)
+    arm = sim_arm(scen)
     try:
         with pytest.warns(UserWarning, match=r"cameras.positions_m\[1\] .* outside the hutch") as rec:
             make_cameras(scen, arm)
@@ -460,11 +460,10 @@ def test_make_cameras_warns_about_a_sim_camera_outside_the_hutch():
 def test_sim_cameras_render_the_cycle_a_stop_condition_sees():
     """During a motion, a camera read from the stop condition renders the arm at that very
     cycle (the driver's live_state) and stamps the frame with its time, at the frame rate."""
-    from drivers.sim_arm import SimArmDriver
     from hil.planning.timing import time_path
     scen = dataclasses.replace(SCENARIO, cameras=cfg(backend="sim", positions_m=((0.9, -0.95, 0.6),),
                                                      look_at_m=((0.0, -0.45, 0.0),)))
-    arm = SimArmDriver(scen)
+    arm = sim_arm(scen)
     try:
         (c,) = make_cameras(scen, arm)
         c.read()

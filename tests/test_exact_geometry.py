@@ -15,7 +15,7 @@ from drivers.link_bounds import coarse_vertices, link7_in_link5, pair_table
 from drivers.link_geometry import ArmHulls, hulls_fingerprint, hulls_of, link_mesh, link_reach
 from drivers.robot_model import (JOINT_ORIGINS, forward_kinematics, holder_capsules, holder_primitives, limits_for,
                                  transform)
-from hil.planning.scene import PlanningScene
+from hil.planning.scene import PlanningScene, scene_for
 
 LIM = limits_for("panda")
 REQ = fcl.DistanceRequest(enable_signed_distance=True)
@@ -23,7 +23,7 @@ REQ = fcl.DistanceRequest(enable_signed_distance=True)
 
 @pytest.fixture(scope="module")
 def scene() -> PlanningScene:
-    return PlanningScene(load_scenario("configs/default.toml"))
+    return scene_for(load_scenario("configs/default.toml"))
 
 
 def _dist(a: list, b: list) -> float:
@@ -183,7 +183,7 @@ def test_a_plan_keeps_the_padding_from_every_object_measured_on_the_meshes(tmp_p
     sc = load_scenario("configs/default.toml", ("trajectory.n_side=2", "planning.workers=1",
                                                 f"planning.cache_dir='{tmp_path}'"))
     plan = plan_acquisition(sc, use_cache=False, progress=False, log=lambda s: None).plan
-    scene = PlanningScene(sc)
+    scene = scene_for(sc)
     meshes = {}
     for link in range(1, 8):
         v, f = link_mesh(link)
@@ -219,7 +219,7 @@ def test_a_plan_keeps_the_padding_from_every_object_measured_on_the_meshes(tmp_p
 
 
 def test_blockers_name_what_keeps_a_configuration_invalid(scene):
-    home = np.radians(np.array(scene.scenario.robot.home_deg, dtype=float))
+    home = np.radians(np.array(scene.robot.home_deg, dtype=float))
     forearm_in_table = np.array([0.0, 1.7, 0.0, -2.0, 0.0, 1.5, 0.78])
     beyond = home.copy()
     beyond[0] = LIM.q_max[0] + 0.1

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import pytest
 
-from drivers.sim_arm import SimArmDriver
+from sim.backends import sim_arm
 from hil.planning.planner import plan_acquisition
 from tests.fault_cells import assert_every_waypoint_once, first_log_time, run_to_completion, small_scenario
 
@@ -84,7 +84,7 @@ def test_fault_cell(lab, kind, position):
     fault = {**KINDS[kind], **trigger}
     sc = small_scenario(tmp, before + [fault], count=5)
     index = len(before)
-    out = run_to_completion(sc, plan, tmp / f"{kind}-{position}", first=SimArmDriver(sc))
+    out = run_to_completion(sc, plan, tmp / f"{kind}-{position}", first=sim_arm(sc))
     assert out.summary is not None and out.summary.complete, out.stops
     assert_every_waypoint_once(plan, out.records)
     # the fault acted exactly once over every session, and the journal says so once

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from drivers.config import FaultConfig
-from drivers.sim_arm import SimArmDriver
+from sim.backends import sim_arm
 from hil.planning.planner import plan_acquisition
 from tests.fault_cells import (KillAtMotion, assert_every_waypoint_once, run_to_completion, small_scenario)
 
@@ -43,7 +43,7 @@ def test_uninterrupted_run_fires_each_fault_once(setup):
 def test_killed_and_resumed_run_reports_what_the_uninterrupted_run_reports(setup, kill_at):
     """Killed before the reflex's motion (1), between the two faults (3) and after both (6)."""
     tmp, sc, plan, ref = setup
-    out = run_to_completion(sc, plan, tmp / f"killed-{kill_at}", first=KillAtMotion(sc, kill_at))
+    out = run_to_completion(sc, plan, tmp / f"killed-{kill_at}", first=KillAtMotion.build(sc, kill_at))
     assert out.stops == ["killed"], out.stops
     assert sum(1 for r in out.records if r["type"] == "start") == 2
     assert_every_waypoint_once(plan, out.records)
@@ -55,7 +55,7 @@ def test_restore_rejects_a_fault_the_schedule_does_not_have(setup):
     _, sc, _, _ = setup
     from drivers.base import FaultProgress, FiredFault
 
-    drv = SimArmDriver(sc)
+    drv = sim_arm(sc)
     try:
         with pytest.raises(ValueError, match="fault #7"):
             drv.restore_faults(FaultProgress(1.0, 2, (FiredFault(7, "reflex", 0.5, 0.5, ""),)))
@@ -67,7 +67,7 @@ def test_restored_box_continues_clock_and_motion_count(setup):
     _, sc, _, _ = setup
     from drivers.base import FaultProgress, FiredFault
 
-    drv = SimArmDriver(sc)
+    drv = sim_arm(sc)
     try:
         drv.box.inject(FaultConfig(kind="joint_offset", joint=1, offset_rad=0.002, at_s=30.0))
         drv.restore_faults(FaultProgress(12.5, 2, (FiredFault(0, "reflex", 4.0, 4.0, "x"),)))

@@ -19,6 +19,8 @@ import pytest
 from drivers.config import load_scenario
 from drivers.errors import CommandRejected, MotionAborted
 from drivers.robot_model import home_rad, limits_for
+from drivers.franka_arm import franka_arm
+from sim.backends import sim_arm
 from fci_server_process import ServerProcess  # noqa: E402  (tests/fci_server_process.py)
 from hil.planning.timing import time_path
 
@@ -42,9 +44,9 @@ def server(tmp_path_factory):
 
 @pytest.fixture
 def arm(server):
-    from drivers.franka_arm import FrankaArmDriver
+    from drivers.franka_arm import franka_arm
 
-    a = FrankaArmDriver(scenario(server.host))
+    a = franka_arm(scenario(server.host))
     yield a
     a.close()
     del a
@@ -189,10 +191,8 @@ def test_short_acquisition_through_pylibfranka_matches_the_in_process_run(tmp_pa
     """configs/emulator.toml (48 way-points, one injected reflex) through pylibfranka against
     the emulator in real time, then the same plan in-process: the same way-points imaged and
     failed, the same joint states at every exposure within tracking tolerance."""
-    from drivers.franka_arm import FrankaArmDriver
-    from drivers.sim_arm import SimArmDriver
     from hil.execution.acquisition import Acquisition
-    from hil.execution.journal import read_journal
+    from hil.common.journal import read_journal
     from hil.planning.planner import plan_acquisition
 
     cfg = REPO / "configs" / "emulator.toml"
@@ -204,10 +204,10 @@ def test_short_acquisition_through_pylibfranka_matches_the_in_process_run(tmp_pa
         assert sc.faults, "the emulator scenario injects a reflex"
         plan = plan_acquisition(sc, progress=False, log=lambda s: None).plan
         runs = {}
-        with FrankaArmDriver(sc) as arm:
+        with franka_arm(sc) as arm:
             runs["fci"] = Acquisition(sc, plan, arm, tmp_path / "fci", progress=False, log=lambda s: None).run()
         sim_sc = load_scenario(cfg, common + ("driver.arm='sim'",))
-        with SimArmDriver(sim_sc) as arm:
+        with sim_arm(sim_sc) as arm:
             runs["sim"] = Acquisition(sim_sc, plan, arm, tmp_path / "sim", progress=False, log=lambda s: None).run()
     finally:
         assert srv.stop() == 0, srv.stderr()
@@ -248,17 +248,18 @@ def test_real_robot_scenario_differs_from_the_emulator_one_only_in_the_driver():
 
 def test_no_simulated_images_of_a_real_arm(tmp_path):
     from hil.imaging.projections import imaging
+    from hil.wiring import open_detector
 
     sc = load_scenario(REPO / "configs" / "franka.toml")
     lines: list[str] = []
-    with imaging(sc, object(), tmp_path, lines.append) as (detector, pool):
+    arm = object()
+    with imaging(sc, arm, open_detector(sc, arm, lines.append), tmp_path, lines.append) as (detector, pool):
         assert detector is None and pool is None
     assert "images only the simulated arm" in lines[0]
 
 
 def test_no_box_at_the_address_is_communication_lost():
     from drivers.errors import CommunicationLost
-    from drivers.franka_arm import FrankaArmDriver
 
     with pytest.raises(CommunicationLost, match="127.0.0.99"):
-        FrankaArmDriver(scenario("127.0.0.99"))  # nothing listens there
+        franka_arm(scenario("127.0.0.99"))  # nothing listens there

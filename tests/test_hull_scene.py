@@ -11,15 +11,15 @@ from drivers.config import load_scenario
 from drivers.link_geometry import ArmHulls, placed_objects
 from drivers.robot_model import forward_kinematics, limits_for
 from hil.planning.ik_search import SearchGrid, ViewSearch
-from hil.planning.scene import PlanningScene
+from hil.planning.scene import scene_for
 
 LIM = limits_for("panda")
 
 
 @pytest.fixture(scope="module")
 def scenes():
-    cap = PlanningScene(load_scenario("configs/default.toml", ("planning.link_geometry='capsules'",)))
-    hull = PlanningScene(load_scenario("configs/default.toml", ("planning.link_geometry='hulls'",)))
+    cap = scene_for(load_scenario("configs/default.toml", ("planning.link_geometry='capsules'",)))
+    hull = scene_for(load_scenario("configs/default.toml", ("planning.link_geometry='hulls'",)))
     return cap, hull
 
 
@@ -65,7 +65,7 @@ def test_a_hull_valid_configuration_keeps_the_padding_from_every_obstacle(scenes
 
 def test_the_search_prefilter_stays_exact_with_hulls(scenes):
     _, hull = scenes
-    sc = hull.scenario
+    sc = load_scenario("configs/default.toml", ("planning.link_geometry='hulls'",))  # hull's scenario
     grid = SearchGrid(30.0, 12.0)
     fast = ViewSearch(sc, grid, hull.valid_many, hull.links_clear)
     plain = ViewSearch(sc, grid, hull.valid_many)

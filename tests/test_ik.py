@@ -1,4 +1,4 @@
-"""The kinematic URDF (drivers.robot_model.kinematic_urdf) and the way-point IK (hil.ik).
+"""The kinematic URDF (drivers.robot_model.kinematic_urdf) and the way-point IK (hil.planning.ik).
 
 Every IK result is checked with drivers.robot_model.forward_kinematics, an implementation
 independent of pinocchio: the sample centre must sit at the isocentre and the beam must
@@ -18,8 +18,8 @@ import pytest
 from drivers.config import Scenario, TrajectoryConfig
 from drivers.robot_model import (JOINT_ORIGINS, base_transform, forward_kinematics, holder_frames, kinematic_urdf,
                                  limits_for, transform)
-from hil.ik import DUPLICATE_RAD, ArmKinematics
-from hil.sampling import lab_from_sample_rotation, sample_waypoints
+from hil.planning.ik import DUPLICATE_RAD, ArmKinematics, kinematics_for
+from hil.planning.sampling import lab_from_sample_rotation, sample_waypoints
 
 E_X = np.array([1.0, 0.0, 0.0])
 
@@ -45,7 +45,7 @@ def _moved_base() -> Scenario:
 
 @pytest.fixture(scope="module")
 def arm() -> ArmKinematics:
-    return ArmKinematics(Scenario())
+    return kinematics_for(Scenario())
 
 
 def _random_directions(n: int, seed: int) -> np.ndarray:
@@ -107,7 +107,7 @@ def test_kinematic_urdf_holder_frames_equal_holder_frames(scenario):
 def test_sample_pose_matches_the_independent_forward_kinematics(scenario):
     """Lab-frame flange and sample_centre poses equal forward_kinematics(q, base)[8] (and
     @ holder_frames) on random q within the limits, to 1e-9 (measured ~1e-15)."""
-    arm = ArmKinematics(scenario)
+    arm = kinematics_for(scenario)
     lim = limits_for(scenario.robot.model)
     rng = np.random.default_rng(7)
     centre = holder_frames(scenario.holder, scenario.sample)["sample_centre"]
@@ -131,7 +131,7 @@ def test_view_error_measures_distance_and_beam_angle(arm):
         q = rng.uniform(arm.q_lo, arm.q_hi)
         d = _random_directions(1, int(rng.integers(1000)))[0]
         pos, ang = arm.view_error(q, d)
-        ipos, iang = _independent_view_error(arm.scenario, q, d)
+        ipos, iang = _independent_view_error(Scenario(), q, d)  # the arm fixture's scenario
         assert pos == pytest.approx(ipos, abs=1e-12)
         assert ang == pytest.approx(iang, abs=1e-7)  # acos near 0 loses ~1e-8
 
@@ -171,7 +171,7 @@ def test_solve_from_a_near_seed_stays_near_it(arm):
 def test_solve_returns_none_when_the_isocentre_is_out_of_reach():
     """A base 2 m from the isocentre: the arm (reach 0.855 m from the shoulder) cannot."""
     s = Scenario()
-    far = ArmKinematics(dataclasses.replace(s, lab=dataclasses.replace(s.lab, robot_base_xyz_m=(0.0, -2.0, -0.4))))
+    far = kinematics_for(dataclasses.replace(s, lab=dataclasses.replace(s.lab, robot_base_xyz_m=(0.0, -2.0, -0.4))))
     for seed in far.reference_seeds():
         assert far.solve(E_X, 0.0, seed) is None
     assert far.candidates(E_X, 4, 3, far.reference_seeds()) == []
@@ -180,7 +180,7 @@ def test_solve_returns_none_when_the_isocentre_is_out_of_reach():
 def test_solutions_respect_the_official_limits_not_the_wider_urdf_ones():
     """A margin makes the solver keep inside official limits minus the margin, even when
     seeded outside (seeds are clipped in)."""
-    arm = ArmKinematics(Scenario(), limit_margin_rad=0.05)
+    arm = kinematics_for(Scenario(), limit_margin_rad=0.05)
     lim = limits_for("panda")
     np.testing.assert_allclose(arm.q_lo, np.array(lim.q_min) + 0.05)
     seed = np.array(lim.q_max) + 0.0698  # the stock URDF's upper limits
@@ -196,7 +196,7 @@ def test_candidates_view_random_directions_accurately(scenario):
     1e-6 rad) of the direction, by the independent forward kinematics; solutions are inside
     the official limits and pairwise distinct; most directions are reached (collisions are
     not checked here; the Panda reaches every direction for some roll in this lab)."""
-    arm = ArmKinematics(scenario)
+    arm = kinematics_for(scenario)
     lim = limits_for(scenario.robot.model)
     reached = 0
     for d in _random_directions(30, 21):

@@ -13,7 +13,7 @@ from drivers.robot_model import base_transform, forward_kinematics, holder_frame
 from hil.planning.analytic_ik import ik_flange
 from hil.planning.ik_search import SearchGrid, ViewSearch
 from hil.planning.sampling import lab_from_sample_rotation, sample_waypoints
-from hil.planning.scene import PlanningScene
+from hil.planning.scene import scene_for
 
 GRID = SearchGrid(roll_step_deg=30.0, q7_step_deg=12.0)
 
@@ -21,7 +21,7 @@ GRID = SearchGrid(roll_step_deg=30.0, q7_step_deg=12.0)
 @pytest.fixture(scope="module")
 def setup():
     sc = scenario_from_dict({"seed": 2, "trajectory": {"kind": "spherical", "n_side": 2}})
-    scene = PlanningScene(sc)
+    scene = scene_for(sc)
     return sc, scene, ViewSearch(sc, GRID, scene.valid_many)
 
 

@@ -16,6 +16,7 @@ from drivers.config import HolderConfig, RobotConfig, Scenario
 from drivers.robot_model import (forward_kinematics, holder_frames, home_rad, limits_for,
                                  transform)
 from sim.lab import PANDA_URDF, Contact, Lab
+from sim.backends import lab_for
 from tests.labs import lab_base
 
 STATIC = ("table", "source_housing", "detector_housing", "floor",
@@ -42,7 +43,7 @@ def _box_faces(lab: Lab, name: str) -> tuple[np.ndarray, np.ndarray]:
 def test_joint_limits_are_the_official_ones(model):
     s = dataclasses.replace(Scenario(), robot=RobotConfig(model=model))
     lim = limits_for(model)
-    with Lab(s, gui=False) as lab:
+    with lab_for(s, gui=False) as lab:
         for i, j in enumerate(lab.joint_indices):
             info = lab.client.getJointInfo(lab.arm_id, j)
             assert info[1].decode() == f"panda_joint{i + 1}"
@@ -76,7 +77,7 @@ def test_no_hand_and_holder_is_primitive(lab):
         for fn in meshes:
             assert os.path.isabs(fn) and os.path.isfile(fn)
     helix = next(l for l in root.iter("link") if l.get("name") == "holder_helix")
-    assert len(helix.findall("visual")) == lab.scenario.holder.sphere_count
+    assert len(helix.findall("visual")) == lab.payload.holder.sphere_count
     assert helix.findall("collision") == []
     for i in lab.holder_link_indices:  # pybullet accepted a positive mass for each
         assert c.getDynamicsInfo(lab.arm_id, i)[0] > 0
@@ -93,7 +94,7 @@ def test_link_index_map(lab):
 # kinematics
 
 def test_link_frames_match_robot_model(lab):
-    s = lab.scenario
+    s = Scenario()  # the fixture's lab is the default one
     lim = limits_for(s.robot.model)
     rng = np.random.default_rng(12345)
     base = lab_base(s)
@@ -110,7 +111,7 @@ def test_link_frames_match_robot_model(lab):
 
 
 def test_sample_link_is_at_sample_centre(lab):
-    s = lab.scenario
+    s = Scenario()  # the fixture's lab is the default one
     rng = np.random.default_rng(7)
     lim = limits_for(s.robot.model)
     local = holder_frames(s.holder, s.sample)["sample_centre"]
@@ -128,7 +129,7 @@ def test_sample_link_is_at_sample_centre(lab):
 def test_curved_gripper(lab):
     s = dataclasses.replace(Scenario(), holder=HolderConfig(gripper="curved"))
     h, smp = s.holder, s.sample
-    with Lab(s, gui=False) as curved:
+    with lab_for(s, gui=False) as curved:
         names = {curved.client.getJointInfo(curved.arm_id, i)[12].decode() for i in curved.holder_link_indices}
         assert {"holder_gripper_leg1", "holder_gripper_leg2"} <= names
         q = home_rad(s)
@@ -152,7 +153,7 @@ def test_curved_gripper(lab):
 # the lab objects
 
 def test_static_obstacles(lab):
-    L = lab.scenario.lab
+    L = lab.lab_cfg
     assert set(STATIC) <= set(lab.obstacles)
     for name in STATIC:
         lab.client.getBodyInfo(lab.obstacles[name])  # raises for a missing body
@@ -184,7 +185,7 @@ def test_static_obstacles(lab):
 
 
 def test_home_and_demo_waypoints_are_clear(lab):
-    s = lab.scenario
+    s = Scenario()  # the fixture's lab is the default one
     for q in [home_rad(s)] + [np.radians(w) for w in s.demo.waypoints_deg]:
         assert lab.arm_contacts(q) == []
         d = lab.arm_obstacle_distances(q, 0.5)
@@ -197,14 +198,14 @@ def test_home_and_demo_waypoints_are_clear(lab):
 
 def _tube_tip(lab: Lab, q) -> np.ndarray:
     """Lab position of the centre of the tube's open end (its far end from the flange)."""
-    s = lab.scenario
+    s = Scenario()  # the fixture's lab is the default one
     return (lab.link_frames(q)[8] @ holder_frames(s.holder, s.sample)["cylinder"]
             @ transform((0, 0, s.holder.cylinder_height_m)))[:3, 3]
 
 
 def test_holder_distance_and_contact_against_box(fresh_lab):
     lab = fresh_lab
-    q = home_rad(lab.scenario)
+    q = home_rad(Scenario())
     flange = lab.link_frames(q)[8]
     assert flange[:3, 2] == pytest.approx((0, 0, -1), abs=1e-9)  # home: the tube hangs straight down
     tip = _tube_tip(lab, q)
@@ -234,7 +235,7 @@ def test_holder_distance_and_contact_against_box(fresh_lab):
 
 def test_box_on_link7_gives_contact(fresh_lab):
     lab = fresh_lab
-    q = home_rad(lab.scenario)
+    q = home_rad(Scenario())
     f7 = lab.link_frames(q)[7]
     centre = (f7 @ np.array([0.0, 0.0, 0.08, 1.0]))[:3]  # inside link 7 (its hull spans z 0.052..0.107)
     lab.add_box("probe", (0.02, 0.02, 0.02), centre)
@@ -256,7 +257,7 @@ def test_box_on_link7_gives_contact(fresh_lab):
 
 def test_rod_obstacle_and_names(fresh_lab):
     lab = fresh_lab
-    q = home_rad(lab.scenario)
+    q = home_rad(Scenario())
     tip = _tube_tip(lab, q)
     r = 0.004
     # a horizontal rod along lab x, 2 cm below the tube's end
@@ -268,13 +269,13 @@ def test_rod_obstacle_and_names(fresh_lab):
 
 
 def test_distance_cap(lab):
-    d = lab.arm_obstacle_distances(home_rad(lab.scenario), 0.05)
+    d = lab.arm_obstacle_distances(home_rad(Scenario()), 0.05)
     assert d[0] == np.inf and np.all(d[1:] == 0.05)
 
 
 def test_two_labs_are_independent():
     s = Scenario()
-    with Lab(s, gui=False) as a, Lab(s, gui=False) as b:
+    with lab_for(s, gui=False) as a, lab_for(s, gui=False) as b:
         assert a.client._client != b.client._client
         assert a.urdf_path != b.urdf_path
         qa = home_rad(s)
@@ -290,7 +291,7 @@ def test_two_labs_are_independent():
 
 
 def test_close_is_idempotent():
-    lab = Lab(Scenario(), gui=False)
+    lab = lab_for(Scenario(), gui=False)
     cid, path = lab.client._client, lab.urdf_path
     assert os.path.isfile(path)
     lab.close()

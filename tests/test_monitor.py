@@ -36,14 +36,15 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from drivers.config import HolderConfig, SampleConfig, Scenario
-from drivers.sim_depth_camera import render_true_depth
+from sim.sim_depth_camera import render_true_depth
 from drivers.depth_camera import DepthFrame, Intrinsics, camera_pose_look_at
 from drivers.lab_geometry import static_boxes
 from drivers.robot_model import capsule_frame, home_rad, limits_for
 from hil.planning.timing import time_segment
-from safety.monitor import STAGES, CollisionMonitor, MonitorDecision
+from safety.monitor import STAGES, MonitorDecision, monitor_for
 from safety.self_filter import HOLDER_LINK, RobotBody, SelfFilter, segment_distances
 from sim.lab import Lab
+from sim.backends import lab_for
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -82,8 +83,8 @@ class Scene:
 
     def __init__(self, scenario: Scenario, capsule_arm: bool = False, size=(212, 120)):
         self.scenario = scenario
-        self.lab = Lab(scenario, gui=False)
-        self.body = RobotBody(scenario)
+        self.lab = lab_for(scenario, gui=False)
+        self.body = RobotBody(scenario.lab, scenario.payload)
         cams = scenario.cameras
         self.k = Intrinsics.from_fov(size[0], size[1], cams.hfov_deg, cams.vfov_deg)
         self.poses = [camera_pose_look_at(p, t) for p, t in zip(cams.positions_m, cams.look_at_m, strict=True)]
@@ -175,7 +176,7 @@ def clean_scene(scene):
 
 @pytest.fixture(scope="module")
 def monitor(scenario):
-    return CollisionMonitor(scenario)
+    return monitor_for(scenario)
 
 
 # ---------------------------------------------------------------------------------------
@@ -268,7 +269,7 @@ def test_segment_distances_match_dense_sampling():
 
 
 def test_capsules_at_many_configurations_equal_one_at_a_time(scenario):
-    body = RobotBody(scenario)
+    body = RobotBody(scenario.lab, scenario.payload)
     qs = random_poses(5, 1)
     many = body.capsules_at(qs)[0]
     for q, ends in zip(qs, many, strict=True):
@@ -280,8 +281,8 @@ def test_signed_distances_are_conservative_against_the_lab_arm(scenario):
     never farther from a point than pybullet's lab arm, which collides as the exact link hulls
     (drivers.link_geometry): our distance is at most the lab's (0.5 mm: pybullet works in single
     precision, its GJK stops early) and within 10 cm of it (a point deep in a capsule can lie outside the hull)."""
-    body = RobotBody(scenario)
-    with Lab(scenario, gui=False) as lab:
+    body = RobotBody(scenario.lab, scenario.payload)
+    with lab_for(scenario, gui=False) as lab:
         c = lab.client
         probe = c.createMultiBody(baseMass=0, baseCollisionShapeIndex=c.createCollisionShape(c.GEOM_SPHERE, radius=1e-4))
         rng = np.random.default_rng(2)
@@ -306,7 +307,7 @@ def test_signed_distances_are_conservative_against_the_lab_arm(scenario):
 
 
 def test_distances_are_signed_and_name_the_link(scenario):
-    body = RobotBody(scenario)
+    body = RobotBody(scenario.lab, scenario.payload)
     q = home_rad(scenario)
     ends, radii, links = body.capsules_at(q)
     i = int(np.flatnonzero(links == 4)[0])
@@ -319,7 +320,7 @@ def test_distances_are_signed_and_name_the_link(scenario):
 @pytest.mark.parametrize("gripper", ["straight", "curved"])
 def test_holder_capsules_enclose_the_sample(gripper):
     s = dataclasses.replace(Scenario(), holder=HolderConfig(gripper=gripper))
-    body = RobotBody(s)
+    body = RobotBody(s.lab, s.payload)
     assert body.sample_margin_m > 0.005  # the sample sits well inside the cylinder's capsule
     corners = body.sample_corners_flange()
     sel = body.links == HOLDER_LINK
@@ -330,7 +331,7 @@ def test_holder_capsules_enclose_the_sample(gripper):
 def test_a_sample_sticking_out_of_the_holder_is_refused():
     s = dataclasses.replace(Scenario(), sample=SampleConfig(size_m=(0.2, 0.2, 0.2)))
     with pytest.raises(ValueError, match="do not enclose the sample"):
-        RobotBody(s)
+        RobotBody(s.lab, s.payload)
 
 
 # ---------------------------------------------------------------------------------------
@@ -354,7 +355,7 @@ def test_self_filter_removes_the_whole_arm_and_keeps_an_object_3cm_away(scenario
     """20 random poses within the official limits: every point of a dense sampling (4 mm) of
     all capsule surfaces (arm and holder) is removed; every point of a box whose nearest point
     is 3 cm from the arm survives."""
-    body = RobotBody(scenario)
+    body = RobotBody(scenario.lab, scenario.payload)
     filt = SelfFilter(body, VALIDATED_OFFSET_M, VALIDATED_SCALE)
     assert filt.band_m.min() > 0.0145 and filt.band_m.max() < 0.03
     rng = np.random.default_rng(4)
@@ -368,7 +369,7 @@ def test_self_filter_removes_the_whole_arm_and_keeps_an_object_3cm_away(scenario
 
 
 def test_default_self_filter_keeps_an_object_3cm_away():
-    body = RobotBody(Scenario())
+    body = RobotBody(Scenario().lab, Scenario().payload)
     mc = Scenario().monitor
     filt = SelfFilter(body, mc.self_filter_offset_m, mc.self_filter_scale)
     rng = np.random.default_rng(6)
@@ -608,7 +609,7 @@ def test_static_lab_next_to_the_arm_is_not_an_intruder(scenario, clean_scene, mo
     assert lab_near.sum() > 20  # the cameras do see the table right below the arm
     dec = monitor.update(frames, lambda t: q, q, None, 3.0)
     assert not dec.stop, dec.reason
-    bare = CollisionMonitor(make_scenario(static_margin_m=0.0))
+    bare = monitor_for(make_scenario(static_margin_m=0.0))
     assert bare.update(frames, lambda t: q, q, None, 3.0).stop
 
 
@@ -645,7 +646,7 @@ def test_isolated_noise_points_do_not_stop(clean_scene, monitor):
     dec = monitor.update(noisy, lambda t: q, q, None, 4.0)
     assert not dec.stop, dec.reason
     assert dec.counts["flagged"] >= 35 and dec.counts["confirmed"] == 0
-    trusting = CollisionMonitor(make_scenario(min_cluster_points=1))
+    trusting = monitor_for(make_scenario(min_cluster_points=1))
     assert trusting.update(noisy, lambda t: q, q, None, 4.0).stop
 
 

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from drivers.config import FaultConfig, scenario_from_dict
-from drivers.factory import make_cameras
+from drivers.registry import make_cameras
 from drivers.robot_model import limits_for
-from drivers.sim_arm import SimArmDriver
+from sim.backends import sim_arm
 from hil.execution.guard import MonitorGuard
 from hil.planning.timing import time_segment
-from safety.monitor import CollisionMonitor
+from safety.monitor import monitor_for
 
 LIM = limits_for("panda")
 
@@ -20,9 +20,9 @@ LIM = limits_for("panda")
 def rig(**extra):
     data = {"seed": 3, "cameras": {"backend": "sim"}, **extra}
     sc = scenario_from_dict(data)
-    drv = SimArmDriver(sc)
+    drv = sim_arm(sc)
     cams = make_cameras(sc, drv)
-    guard = MonitorGuard(CollisionMonitor(sc), cams, sc.cameras.fps, sc.monitor.horizon_s)
+    guard = MonitorGuard(monitor_for(sc), cams, sc.cameras.fps, sc.monitor.horizon_s)
     return sc, drv, guard
 
 
@@ -109,7 +109,7 @@ def test_a_frozen_camera_stops_the_arm():
 
 def test_small_spherical_run_with_an_empty_hutch_has_no_stops(tmp_path):
     from hil.execution.acquisition import Acquisition
-    from hil.execution.journal import read_journal
+    from hil.common.journal import read_journal
     from hil.planning.planner import plan_acquisition
 
     # N_side = 1: the 12 HEALPix base pixels, spread over the whole sphere (the full 1200-view
@@ -118,9 +118,9 @@ def test_small_spherical_run_with_an_empty_hutch_has_no_stops(tmp_path):
                              "planning": {"workers": 1, "cache_dir": str(tmp_path / "cache")}})
     plan = plan_acquisition(sc, progress=False, log=lambda s: None).plan
     assert plan.planned.sum() >= 6
-    drv = SimArmDriver(sc)
+    drv = sim_arm(sc)
     try:
-        guard = MonitorGuard(CollisionMonitor(sc), make_cameras(sc, drv), sc.cameras.fps, sc.monitor.horizon_s)
+        guard = MonitorGuard(monitor_for(sc), make_cameras(sc, drv), sc.cameras.fps, sc.monitor.horizon_s)
         summary = Acquisition(sc, plan, drv, tmp_path, log=lambda s: None, progress=False, guard=guard).run()
     finally:
         drv.close()
@@ -135,15 +135,15 @@ def test_full_runs_with_an_empty_hutch_have_no_stops(tmp_path, kind):
     """The whole 900-view circle and 1200-view sphere under the monitor: the self-filter
     removes the arm, holder and sample in every pose (slow: about 10 min each)."""
     from hil.execution.acquisition import Acquisition
-    from hil.execution.journal import read_journal
+    from hil.common.journal import read_journal
     from hil.planning.planner import plan_acquisition
 
     sc = scenario_from_dict({"seed": 3, "cameras": {"backend": "sim"}, "trajectory": {"kind": kind},
                              "planning": {"cache_dir": str(tmp_path / "cache")}})
     plan = plan_acquisition(sc, progress=False, log=lambda s: None).plan
-    drv = SimArmDriver(sc)
+    drv = sim_arm(sc)
     try:
-        guard = MonitorGuard(CollisionMonitor(sc), make_cameras(sc, drv), sc.cameras.fps, sc.monitor.horizon_s)
+        guard = MonitorGuard(monitor_for(sc), make_cameras(sc, drv), sc.cameras.fps, sc.monitor.horizon_s)
         summary = Acquisition(sc, plan, drv, tmp_path, log=lambda s: None, progress=False, guard=guard).run()
     finally:
         drv.close()
@@ -164,7 +164,7 @@ def test_full_runs_with_an_empty_hutch_have_no_stops(tmp_path, kind):
 def test_run_stop_is_journaled_then_resumed_or_aborted(tmp_path, policy):
     from drivers.robot_model import base_transform, forward_kinematics
     from hil.execution.acquisition import Acquisition, RunError
-    from hil.execution.journal import read_journal
+    from hil.common.journal import read_journal
     from hil.planning.planner import plan_acquisition
     import math
 
@@ -186,9 +186,9 @@ def test_run_stop_is_journaled_then_resumed_or_aborted(tmp_path, policy):
     sc = scenario_from_dict({**base, "faults": [{"kind": "obstacle", "motion": 1, "after_s": 0.02, "shape": "box",
                                                  "size_m": [0.08, 0.08, 0.08], "position_m": spot.tolist(),
                                                  "duration_s": 1.5}]})
-    drv = SimArmDriver(sc)
+    drv = sim_arm(sc)
     try:
-        guard = MonitorGuard(CollisionMonitor(sc), make_cameras(sc, drv), sc.cameras.fps, sc.monitor.horizon_s)
+        guard = MonitorGuard(monitor_for(sc), make_cameras(sc, drv), sc.cameras.fps, sc.monitor.horizon_s)
         acq = Acquisition(sc, plan, drv, tmp_path, log=lambda s: None, progress=False, guard=guard)
         if policy == "abort":
             with pytest.raises(RunError, match="on_stop"):

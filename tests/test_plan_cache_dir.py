@@ -34,11 +34,11 @@ def test_directory_at_the_cache_file_path_names_it_and_says_what_to_do(tmp_path:
 def test_cli_plan_with_a_directory_at_the_cache_file_path(tmp_path: Path):
     from drivers.config import load_scenario
     from hil.planning.identifiers import environment_id, request_id
-    from hil.planning.scene import PlanningScene
+    from hil.planning.scene import scene_for
 
     sets = ("trajectory.n_side=1", "planning.workers=1", f"planning.cache_dir='{tmp_path / 'cache'}'")
     sc = load_scenario(ROOT / "configs" / "default.toml", sets)
-    blocked = plan_path(tmp_path / "cache", environment_id(PlanningScene(sc).describe(), sc), request_id(sc))
+    blocked = plan_path(tmp_path / "cache", environment_id(scene_for(sc).describe(), sc), request_id(sc))
     blocked.mkdir(parents=True)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     argv = [sys.executable, "-m", "hil.cli", "plan", "--config", str(ROOT / "configs" / "default.toml")]

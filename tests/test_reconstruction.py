@@ -123,8 +123,8 @@ def test_run_writes_seeded_flat_fields(run_dir):
     image, meta = read_projection(run_dir / names[0])
     assert image.dtype == np.uint16 and image.shape == (360, 360) and meta["flat"] is True and meta["index"] == 0
     sc = load_scenario(run_dir / "scenario.toml")
-    det = SimDetector(sc, lambda: np.eye(4), binning=8, photons=sc.detector.photons,
-                      gain_amplitude=sc.detector.gain_amplitude)
+    det = SimDetector(sc.lab, sc.payload, lambda: np.eye(4), binning=8, photons=sc.detector.photons,
+                      gain_amplitude=sc.detector.gain_amplitude, seed=sc.seed)
     assert np.array_equal(det.expose_flat(0.0, 1.0, index=0).image, image)  # reproducible from the seed
     # the mean of the four flats is photons x the gain map, to the Poisson noise of four
     # flats (0.35 % a pixel): the gain map's 2 % pattern is there, not uniform counts
@@ -137,8 +137,8 @@ def test_run_writes_seeded_flat_fields(run_dir):
 
 
 def test_flats_have_their_own_noise_and_leave_the_exposures_alone(tmp_path):
-    a = SimDetector(SC, lambda: np.eye(4), binning=16, seed=7)
-    b = SimDetector(SC, lambda: np.eye(4), binning=16, seed=7)
+    a = SimDetector(SC.lab, SC.payload, lambda: np.eye(4), binning=16, seed=7)
+    b = SimDetector(SC.lab, SC.payload, lambda: np.eye(4), binning=16, seed=7)
     f0, f1 = a.expose_flat(0.0, 1.0, 0), a.expose_flat(0.0, 1.0, 1)
     assert f0.metadata["flat"] and f0.index == 0 and not np.array_equal(f0.image, f1.image)
     assert np.isnan(f0.reported_pose).all()  # no object
@@ -146,7 +146,7 @@ def test_flats_have_their_own_noise_and_leave_the_exposures_alone(tmp_path):
     pose = np.eye(4)
     assert np.array_equal(a.expose(0.0, pose, 1.0).image, b.expose(0.0, pose, 1.0).image)
     # a flat's noise is not any exposure's: flat k and exposure k of an empty scene differ
-    empty = SimDetector(SC, lambda: pose, binning=16, seed=7, solids=[])
+    empty = SimDetector(SC.lab, SC.payload, lambda: pose, binning=16, seed=7, solids=[])
     assert not np.array_equal(empty.render(pose, 0), f0.image)
     # a resumed run takes only the flats it is missing
     assert take_flats(a, tmp_path, 3, 1.0, log=lambda m: None) == 3
@@ -168,11 +168,11 @@ def test_flats_have_their_own_noise_and_leave_the_exposures_alone(tmp_path):
 
 def test_flats_need_the_holder_out_of_the_beam():
     from drivers.robot_model import home_rad, transform
-    from hil.planning.ik import ArmKinematics
+    from hil.planning.ik import kinematics_for
     from hil.imaging.projections import holder_in_beam
 
     g = ConeBeamGeometry.from_lab(SC.lab, 4)
-    at_home = ArmKinematics(SC).cylinder_pose(home_rad(SC))
+    at_home = kinematics_for(SC).cylinder_pose(home_rad(SC))
     assert not holder_in_beam(SC, g, at_home)  # where every run starts: the flats are taken
     centre_z = SC.sample.plate_height_m + SC.sample.size_m[2] / 2
     assert holder_in_beam(SC, g, transform((0.0, 0.0, -centre_z)))  # the sample at the isocentre
@@ -184,8 +184,8 @@ def test_flats_remove_the_gain_pattern_from_the_line_integrals(run_dir):
     g = ConeBeamGeometry.from_lab(sc.lab, 8)
     flat, n, how = rec.flat_field(run_dir, sc, g)
     assert n == 4 and "mean of 4" in how
-    det = SimDetector(sc, lambda: np.eye(4), binning=8, photons=sc.detector.photons,
-                      gain_amplitude=sc.detector.gain_amplitude)
+    det = SimDetector(sc.lab, sc.payload, lambda: np.eye(4), binning=8, photons=sc.detector.photons,
+                      gain_amplitude=sc.detector.gain_amplitude, seed=sc.seed)
     air = det.expose_flat(0.0, 1.0, index=99).image  # an exposure of air: its line integrals should be 0
     nominal = np.full_like(flat, sc.detector.photons)
     # 8 x 8 binning averages the Poisson noise down (to ~0.1 %) and keeps the smooth gain pattern

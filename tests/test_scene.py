@@ -13,7 +13,7 @@ import pytest
 from drivers.config import scenario_from_dict
 from drivers.lab_geometry import LabBox
 from drivers.robot_model import base_transform, forward_kinematics, holder_capsules, home_rad, limits_for
-from hil.planning.scene import PlanningScene, segment_box_dist2, segment_segment_dist2
+from hil.planning.scene import PlanningScene, scene_for, segment_box_dist2, segment_segment_dist2
 
 #: this file tests the capsule model (planning.link_geometry = "capsules", its padding before
 #: issue 12); the exact geometry (the default) is tested in test_hull_scene.py
@@ -29,12 +29,12 @@ FOREARM_IN_TABLE = np.array([0.0, 1.7, 0.0, -2.0, 0.0, 1.5, 0.78])
 
 @pytest.fixture(scope="module")
 def full() -> PlanningScene:
-    return PlanningScene(SC, "full")
+    return scene_for(SC, "full")
 
 
 @pytest.fixture(scope="module")
 def no_beam() -> PlanningScene:
-    return PlanningScene(SC, "table_only_no_beam")
+    return scene_for(SC, "table_only_no_beam")
 
 
 def holder_cylinder_centre(q: np.ndarray) -> np.ndarray:
@@ -52,16 +52,16 @@ def in_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 # the objects
 
 def test_variants_hold_the_right_objects():
-    names = {v: {o.name for o in PlanningScene(SC, v).obstacles} for v in ("full", "table_only", "table_only_no_beam")}
+    names = {v: {o.name for o in scene_for(SC, v).obstacles} for v in ("full", "table_only", "table_only_no_beam")}
     assert names["full"] == STATIC | {"beam"}
     assert names["table_only"] == {"table", "beam"}
     assert names["table_only_no_beam"] == {"table"}
     # the default is the scenario's planning.scene
     sc = dataclasses.replace(SC, planning=dataclasses.replace(SC.planning, scene="table_only"))
-    assert PlanningScene(sc).variant == "table_only"
-    assert PlanningScene(SC).variant == SC.planning.scene == "full"
+    assert scene_for(sc).variant == "table_only"
+    assert scene_for(SC).variant == SC.planning.scene == "full"
     with pytest.raises(ValueError, match="variant"):
-        PlanningScene(SC, "no_table")
+        scene_for(SC, "no_table")
 
 
 def test_beam_box_runs_from_focal_spot_to_detector_and_only_arm_links_may_not_enter(full):
@@ -79,14 +79,14 @@ def test_describe_is_canonical_json_and_tracks_the_environment(full):
     d = full.describe()
     text = json.dumps(d, sort_keys=True)
     assert json.loads(text) == d
-    assert text == json.dumps(PlanningScene(SC, "full").describe(), sort_keys=True)  # same scenario, same text
+    assert text == json.dumps(scene_for(SC, "full").describe(), sort_keys=True)  # same scenario, same text
     kinds = {e["name"]: e for e in d}
     assert {"robot", "beam", "table", "holder_capsule0"} <= set(kinds)
     assert kinds["beam"]["shape"] == "box" and kinds["holder_capsule0"]["shape"] == "capsule"
     assert sum(e["kind"] == "arm" for e in d) == len(full.capsules)
     padded = dataclasses.replace(SC, planning=dataclasses.replace(SC.planning, link_padding_m=0.02))
     extra = [LabBox("probe", "test", (0.1, 0.1, 0.1), (0.3, 0.3, 0.3))]
-    for other in (PlanningScene(padded), PlanningScene(SC, "table_only"), PlanningScene(SC, extra_boxes=extra)):
+    for other in (scene_for(padded), scene_for(SC, "table_only"), scene_for(SC, extra_boxes=extra)):
         assert json.dumps(other.describe(), sort_keys=True) != text
 
 
@@ -141,7 +141,7 @@ def test_an_arm_link_in_the_beam_is_invalid_the_holder_in_the_beam_is_valid(full
     arm_in_beam = next(q for q in free if no_beam.in_beam(q))
     assert not full.is_valid(arm_in_beam)
     assert "beam" in full.first_collision(arm_in_beam)
-    assert not PlanningScene(SC, "table_only").is_valid(arm_in_beam)
+    assert not scene_for(SC, "table_only").is_valid(arm_in_beam)
     # 2) the holder in the beam (its cylinder's centre inside the box, by forward kinematics)
     centres = holder_cylinder_centre(qs)
     holder_in = qs[in_box(centres, beam.lo, beam.hi)]
@@ -160,8 +160,8 @@ def test_in_beam_ignores_padding_that_is_valid_checks(full):
     # a link just outside the beam, closer than the padding: invalid, but not in the beam
     rng = np.random.default_rng(11)
     padded = dataclasses.replace(SC, planning=dataclasses.replace(SC.planning, link_padding_m=0.05))
-    wide = PlanningScene(padded, "table_only")
-    no_pad_beam = PlanningScene(dataclasses.replace(SC, planning=dataclasses.replace(SC.planning, link_padding_m=0.0)),
+    wide = scene_for(padded, "table_only")
+    no_pad_beam = scene_for(dataclasses.replace(SC, planning=dataclasses.replace(SC.planning, link_padding_m=0.0)),
                                 "table_only")
     qs = rng.uniform(full.q_min, full.q_max, (4000, 7))
     near = [q for q in qs[no_pad_beam.valid_many(qs)] if not wide.is_valid(q)
@@ -192,7 +192,7 @@ def test_joint_limits_are_the_official_ones(full):
             assert full.within_limits(q)  # the bounds themselves are allowed
     assert not full.is_valid(np.where(np.arange(7) == 2, np.nan, HOME))
     # FR3: J6 must be >= 0.4398 rad (the Panda allows -0.0175)
-    fr3 = PlanningScene(scenario_from_dict({"robot": {"model": "fr3"}, "planning": CAPSULES}))
+    fr3 = scene_for(scenario_from_dict({"robot": {"model": "fr3"}, "planning": CAPSULES}))
     q = HOME.copy()
     q[5] = 0.3
     assert full.within_limits(q) and not fr3.within_limits(q) and not fr3.is_valid(q)
@@ -265,13 +265,13 @@ def test_segment_valid_catches_a_thin_wall_a_coarse_step_misses():
     qa[0], qb[0] = -0.6, 0.6  # J1 sweeps the holder sideways (along lab x) in front of the robot
     q_wall = qa + 0.25 * (qb - qa)
     wall = LabBox("thin_wall", "test", (0.002, 0.06, 0.06), tuple(holder_cylinder_centre(q_wall)))
-    scene = PlanningScene(SC, "full", extra_boxes=[wall])
+    scene = scene_for(SC, "full", extra_boxes=[wall])
     assert scene.is_valid(qa) and scene.is_valid(qb)
     assert not scene.is_valid(q_wall) and "thin_wall" in scene.first_collision(q_wall)
     # a 0.6 rad step checks s = 0, 0.5, 1 only: all clear of the 2 mm wall
     assert scene.segment_valid(qa, qb, 0.6)
     assert not scene.segment_valid(qa, qb, SC.planning.check_step_rad)
-    assert PlanningScene(SC, "full").segment_valid(qa, qb, SC.planning.check_step_rad)  # the wall is the cause
+    assert scene_for(SC, "full").segment_valid(qa, qb, SC.planning.check_step_rad)  # the wall is the cause
 
 
 def test_segment_valid_includes_the_end_points(full):

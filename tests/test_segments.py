@@ -15,7 +15,7 @@ import hil.planning.segments as segments
 from drivers.config import Scenario
 from drivers.lab_geometry import LabBox
 from drivers.robot_model import home_rad
-from hil.planning.scene import PlanningScene
+from hil.planning.scene import PlanningScene, scene_for
 from hil.planning.segments import SegmentPath, path_valid, plan_segment
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -33,10 +33,10 @@ FINE_STEP_RAD = 1e-3
 def blocked_scene() -> PlanningScene:
     """The full scene plus a 12 cm block centred where the flange is halfway along the straight
     QA-QB line."""
-    free = PlanningScene(SC)
+    free = scene_for(SC)
     gripper = [c.name for c in free.capsules].index("holder_capsule0")  # starts at the flange origin
     flange_mid = free.capsule_segments(0.5 * (QA + QB))[gripper][0]
-    return PlanningScene(SC, "full", extra_boxes=[LabBox("block", "test", (0.12, 0.12, 0.12), tuple(flange_mid))])
+    return scene_for(SC, "full", extra_boxes=[LabBox("block", "test", (0.12, 0.12, 0.12), tuple(flange_mid))])
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def blocked() -> PlanningScene:
 
 
 def test_free_straight_line_is_one_edge():
-    scene = PlanningScene(SC)
+    scene = scene_for(SC)
     q1 = np.radians(SC.demo.waypoints_deg[0])
     path = plan_segment(scene, HOME, q1, PL, seed=1)
     assert isinstance(path, SegmentPath) and path.method == "straight"
@@ -81,7 +81,7 @@ def test_ompl_motion_validator_gives_a_verified_path_too(blocked):
 
 
 def test_unreachable_start_or_goal_gives_none():
-    scene = PlanningScene(SC)
+    scene = scene_for(SC)
     assert not scene.is_valid(FOREARM_IN_TABLE)
     assert plan_segment(scene, HOME, FOREARM_IN_TABLE, PL, seed=1) is None
     assert plan_segment(scene, FOREARM_IN_TABLE, HOME, PL, seed=1) is None

@@ -27,7 +27,7 @@ HOLES = {f"helix sphere {i}" for i in range(50)} | {f"helix hole {i}" for i in r
 
 
 def det(pose, binning=8, noise=False, **kw) -> SimDetector:
-    return SimDetector(SC, lambda: pose, binning=binning, photons=kw.pop("photons", PHOTONS), noise=noise, **kw)
+    return SimDetector(SC.lab, SC.payload, lambda: pose, binning=binning, photons=kw.pop("photons", PHOTONS), noise=noise, **{"seed": SC.seed, **kw})
 
 
 def projected_helix(d: SimDetector, pose) -> np.ndarray:
@@ -83,7 +83,7 @@ def test_exposure_fields_and_defaults(images):
     assert np.allclose(e.reported_pose, POSE0) and np.allclose(e.metadata["true_pose"], POSE0)
     assert np.allclose(images["1"].metadata["true_pose"], POSE1)
     assert np.allclose(images["1"].reported_pose, POSE0)  # reported != true
-    g = SimDetector(SC, lambda: POSE0).geometry  # the lab default: 4x4 binning
+    g = SimDetector(SC.lab, SC.payload, lambda: POSE0, seed=SC.seed).geometry  # the lab default: 4x4 binning
     assert (g.rows, g.cols) == (720, 720)
     with pytest.raises(ValueError):
         Exposure(np.zeros((2, 2)), 0.0, 4, 1.0, np.eye(4), 0)

@@ -46,7 +46,7 @@ from drivers.base import ArmDriver, FaultProgress, FiredFault, RobotMode
 from drivers.config import Scenario
 from drivers.errors import ArmError, MotionAborted, RecoveryFailed, UserStopped
 from drivers.robot_model import home_rad, limits_for
-from hil.execution.journal import Journal, read_journal
+from hil.common.journal import Journal, read_journal
 from hil.planning.plan_store import Plan
 from hil.common.progress import Progress
 from hil.planning.timing import time_path
@@ -141,12 +141,12 @@ class Acquisition:
 
     def __init__(self, scenario: Scenario, plan: Plan, arm: ArmDriver, run_dir: Path, scene=None,
                  log: Log = print, progress: bool = True, guard=None, detector=None, pool=None):
-        from hil.planning.ik import ArmKinematics
-        from hil.planning.scene import PlanningScene
+        from hil.planning.ik import kinematics_for
+        from hil.planning.scene import scene_for
 
         self.scenario, self.plan, self.arm, self.run_dir = scenario, plan, arm, Path(run_dir)
-        self.scene = scene or PlanningScene(scenario)
-        self.kin = ArmKinematics(scenario)
+        self.scene = scene or scene_for(scenario)
+        self.kin = kinematics_for(scenario)
         self.limits = limits_for(scenario.robot.model)
         self.home = home_rad(scenario)
         self.log, self.progress = log, progress
@@ -400,7 +400,8 @@ class Acquisition:
         key = (beam, *sorted(planning.items()))
         if key not in cache:
             pl = dataclasses.replace(self.scenario.planning, **planning)
-            cache[key] = PlanningScene(dataclasses.replace(self.scenario, planning=pl), self.scene.variant,
+            sc = self.scenario
+            cache[key] = PlanningScene(pl, sc.lab, sc.robot, sc.payload, self.scene.variant,
                                        self.scene.extra_boxes, beam=beam)
         return cache[key]
 

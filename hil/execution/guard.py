@@ -11,7 +11,7 @@ returns a reason and the driver brakes the arm to rest: it fails closed.
 from __future__ import annotations
 
 from collections import deque
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -67,7 +67,7 @@ class MonitorGuard:
         rows = trajectory.positions
         step = max(1, int(round(0.01 / trajectory.dt)))  # future configurations every 10 ms
         ahead = int(round(self.horizon_s / trajectory.dt))
-        count = {"k": -1, "next": None}
+        count: dict[str, Any] = {"k": -1, "next": None}
 
         def stop(state: ArmState) -> Optional[str]:
             count["k"] += 1

@@ -44,7 +44,7 @@ from typing import Optional
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import OptimizeResult, least_squares
 
 from drivers.config import CalibrationConfig, Scenario
 from drivers.detector import ConeBeamGeometry
@@ -171,7 +171,7 @@ class HelixCalibrator:
         self.radius_px = sphere_radius_m * mag / pitch
         k = 2 * int(math.ceil(2.0 * self.radius_px)) + 1  # disc wider than a sphere's shadow
         self._tophat_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-        self._sigma = max(0.5, 0.5 * self.radius_px)
+        self._sigma = max(0.5, 0.5 * float(self.radius_px))
         self._centroid_r = self.radius_px + 1.0
         self._helix_centre_local = self.helix.mean(axis=0)
 
@@ -297,7 +297,7 @@ class HelixCalibrator:
         return np.array(sorted((c, s) for s, c in best.items()), dtype=int).reshape(-1, 2)
 
     def _fit(self, reported: np.ndarray, x0: np.ndarray, pivot: np.ndarray, obs: np.ndarray,
-             pts: np.ndarray) -> np.ndarray:
+             pts: np.ndarray) -> OptimizeResult:
         """LM fit of the correction x (6,) so that the spheres ``pts`` (cylinder frame) project
         onto ``obs`` (col, row), with soft-L1 applied to each point's residual norm."""
         scale = float(self.settings.robust_scale_px)

@@ -425,7 +425,7 @@ def read_rtk_geometry(path: str | os.PathLike) -> list[dict]:
     if root.tag != "RTKThreeDCircularGeometry":
         raise ValueError(f"not an RTK geometry file: root element {root.tag!r}")
     current = {name: 0.0 for name in RTK_PARAMETER_NAMES}
-    views = []
+    views: list[dict] = []
     for element in root:
         if element.tag in current:
             current[element.tag] = _xml_number(path, element, "")

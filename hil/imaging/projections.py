@@ -28,12 +28,15 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator, Optional
+from typing import TYPE_CHECKING, Callable, Iterator, Optional
 
 import numpy as np
 
 from drivers.config import Scenario
 from hil.common.workers import exit_with_parent
+
+if TYPE_CHECKING:
+    from hil.imaging.calibration import HelixCalibrator
 
 PROJECTIONS_DIR = "projections"
 
@@ -60,7 +63,7 @@ def write_projection(run_dir: Path, index: int, image: np.ndarray, meta: dict, n
     Returns the name relative to ``run_dir``."""
     import tifffile
 
-    from hil.execution.journal import _plain
+    from hil.common.journal import _plain
 
     name = projection_name(index) if name is None else name
     path = Path(run_dir) / name
@@ -77,6 +80,8 @@ def read_projection(path: "str | Path") -> tuple[np.ndarray, dict]:
 
     with tifffile.TiffFile(path) as tif:
         page = tif.pages[0]
+        if not isinstance(page, tifffile.TiffPage):  # the first page is never a frame (tifffile's default)
+            raise ValueError(f"{path}: the first TIFF page is a {type(page).__name__}, not a page")
         image = page.asarray()
         desc = page.description
     try:
@@ -140,6 +145,8 @@ def _calibrate_file(path: str, reported_pose: np.ndarray, calibrator=None) -> di
     from hil.imaging.calibration import ImageError
 
     cal = calibrator or _CALIBRATOR
+    if cal is None:
+        raise RuntimeError("no calibrator: neither given nor set up in this worker (_init_worker)")
     try:
         image, _ = read_projection(path)
         return result_fields(cal.calibrate(image, reported_pose))
@@ -168,7 +175,7 @@ class CalibrationPool:
         self._pending: dict[int, tuple[Future, str, np.ndarray]] = {}
         self._done: list[tuple[int, dict]] = []
         self._pool: Optional[ProcessPoolExecutor] = None
-        self._calibrator = None
+        self._calibrator: Optional[HelixCalibrator] = None
         if self.workers > 0:
             # spawn, not fork: the main process holds a pybullet client and threads
             ctx = multiprocessing.get_context("spawn")
@@ -295,11 +302,11 @@ def take_flats(detector, run_dir: Path, count: int, exposure_s: float, time_s: f
 def _start_flats(scenario: Scenario, arm, detector, run_dir: Path, log: Callable[[str], None]) -> None:
     """The flat fields at the start of imaging, if the holder is out of the beam where the
     joint sensors say the arm is (at the home pose it is); otherwise none, said so."""
-    from hil.planning.ik import ArmKinematics
+    from hil.planning.ik import kinematics_for
 
     try:
         st = arm.read_state()
-        if holder_in_beam(scenario, detector.geometry, ArmKinematics(scenario).cylinder_pose(st.q)):
+        if holder_in_beam(scenario, detector.geometry, kinematics_for(scenario).cylinder_pose(st.q)):
             log("  no flat fields taken: the holder is in the beam at the start pose (they need an empty beam; "
                 "the reconstruction then assumes nominal counts)")
             return
@@ -313,23 +320,13 @@ def _start_flats(scenario: Scenario, arm, detector, run_dir: Path, log: Callable
 
 
 @contextmanager
-def imaging(scenario: Scenario, arm, run_dir: Path,
+def imaging(scenario: Scenario, arm, detector, run_dir: Path,
             log: Callable[[str], None] = print) -> Iterator[tuple[object, Optional[CalibrationPool]]]:
-    """The run's X-ray detector (``drivers.factory.make_detector``; None for "none") and
+    """The run's X-ray ``detector`` (``hil.wiring.open_detector``; None: no images) and its
     calibration pool (None without a detector or with ``calibration.enabled = false``);
     saves the detector geometry into the run directory and takes the ``detector.flats``
     flat fields it does not have yet (now, before the arm moves, and only if the holder is out
     of the beam there, as at the home pose); closes both at the end."""
-    from drivers.factory import LOOPBACK, make_detector
-
-    cfg = scenario.driver
-    if scenario.detector.backend == "sim" and cfg.arm == "franka" and cfg.host not in LOOPBACK:
-        # a real controller: the simulated detector would image a simulated arm, not this one
-        log(f"X-ray detector: none (detector.backend = 'sim' images only the simulated arm, and driver.host = "
-            f"{cfg.host!r} is a real controller)")
-        detector = None
-    else:
-        detector = make_detector(scenario, arm)
     pool = None
     try:
         if detector is not None:

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from drivers.config import HolderConfig, LabConfig, SampleConfig
+from drivers.config import LabConfig, Payload
 from drivers.franka_volumes import BOX_SELF_COLLISION_PAIRS, franka_sc_segments
 from drivers.robot_model import base_transform, forward_kinematics, holder_capsules
 from hil.planning.distances import segment_segment_dist2
@@ -30,17 +30,17 @@ class BoxModelCheck:
 
     Args:
         lab: the lab config (robot base pose).
-        holder, sample: the payload (the holder's capsules are checked as the box does).
+        payload: the holder and sample (the holder's capsules are checked as the box does).
         distance_m: added to every radius, m (two volumes closer than twice it fail).
     """
 
-    def __init__(self, lab: LabConfig, holder: HolderConfig, sample: SampleConfig, distance_m: float):
+    def __init__(self, lab: LabConfig, payload: Payload, distance_m: float):
         if not distance_m >= 0.0:
             raise ValueError(f"distance_m = {distance_m!r}: must be >= 0 m")
         self.base = base_transform(lab.robot_base_xyz_m, math.radians(lab.robot_base_yaw_deg))
         caps = [(link, p0, p1, r) for link, p0, p1, r, _ in franka_sc_segments(distance_m)]
         caps += [(HOLDER_LINK, np.asarray(p0, float), np.asarray(p1, float), r + distance_m)
-                 for p0, p1, r in holder_capsules(holder, sample)]
+                 for p0, p1, r in holder_capsules(payload.holder, payload.sample)]
         self.links = np.array([c[0] for c in caps])
         pts = np.ones((len(caps), 4, 2))
         pts[:, :3, 0] = [c[1] for c in caps]

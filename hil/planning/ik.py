@@ -7,7 +7,8 @@ angles in rad, joint positions (7,) in rad ordered J1..J7. The sample frame is t
 frame, reached when the lab-from-sample rotation R has ``R @ d = e_x`` (see
 ``hil.planning.sampling``), with the roll about the beam axis free.
 
-The arm is a pinocchio model of ``drivers.robot_model.kinematic_urdf``, its base placed at
+The arm is a pinocchio model of ``drivers.urdf.arm_urdf`` (the text of
+``drivers.robot_model.kinematic_urdf``), its base placed at
 ``lab.robot_base_xyz_m`` / ``lab.robot_base_yaw_deg``, so ``data.oMf`` and ``data.oMi`` are
 lab-frame poses. ``solve`` is a 6-D closed-loop IK (Levenberg-Marquardt damped least
 squares on the SE(3) log error in the sample frame, exact with ``Jlog6``); joints are kept
@@ -24,8 +25,9 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg.lapack import dposv
 
-from drivers.config import Scenario
-from drivers.robot_model import base_transform, holder_frames, home_rad, kinematic_urdf, limits_for
+from drivers.config import LabConfig, Payload, RobotConfig, Scenario
+from drivers.robot_model import base_transform, holder_frames, limits_for
+from drivers.urdf import arm_urdf
 from hil.planning.sampling import lab_from_sample_rotation
 
 #: Solutions closer than this in joint space (Euclidean norm over J1..J7, rad) are one.
@@ -75,7 +77,9 @@ class ArmKinematics:
     """Lab-frame kinematics and IK of the arm with the scenario's holder.
 
     Args:
-        scenario: the scenario (lab base pose, holder, sample, robot model).
+        lab: the lab (the robot base pose).
+        robot: the robot model (its official limits) and the home configuration.
+        payload: the holder and sample (the ``holder_cylinder`` and ``sample_centre`` frames).
         limit_margin_rad: solutions keep this far inside the official position limits
             (rad), so that they are strictly inside.
 
@@ -89,11 +93,10 @@ class ArmKinematics:
     One instance holds one pinocchio ``data``: use one instance per thread or process.
     """
 
-    def __init__(self, scenario: Scenario, limit_margin_rad: float = 1e-3):
-        self.scenario = scenario
-        lab = scenario.lab
+    def __init__(self, lab: LabConfig, robot: RobotConfig, payload: Payload, limit_margin_rad: float = 1e-3):
+        self.lab, self.robot, self.payload = lab, robot, payload
         self.base = base_transform(lab.robot_base_xyz_m, math.radians(lab.robot_base_yaw_deg))
-        self.model = pin.buildModelFromXML(kinematic_urdf(scenario))
+        self.model = pin.buildModelFromXML(arm_urdf(robot.model, payload))
         base = pin.SE3(self.base[:3, :3].copy(), self.base[:3, 3].copy())
         # place the base in the lab: the first joint and every frame fixed to the universe
         self.model.jointPlacements[1] = base * self.model.jointPlacements[1]
@@ -103,7 +106,7 @@ class ArmKinematics:
         self.data = self.model.createData()
         self.flange_id = self.model.getFrameId("panda_link8")
         self.sample_id = self.model.getFrameId("sample_centre")
-        lim = limits_for(scenario.robot.model)
+        lim = limits_for(robot.model)
         self.q_min = np.array(lim.q_min, dtype=float)
         self.q_max = np.array(lim.q_max, dtype=float)
         if not 0.0 <= limit_margin_rad < 0.5 * float(np.min(self.q_max - self.q_min)):
@@ -114,7 +117,7 @@ class ArmKinematics:
         self.q_hi = self.q_max - limit_margin_rad
         self._reference_seeds: Optional[tuple[np.ndarray, ...]] = None
         self._eye6 = np.eye(6)
-        self._flange_from_cylinder = holder_frames(scenario.holder, scenario.sample)["cylinder"]
+        self._flange_from_cylinder = holder_frames(payload.holder, payload.sample)["cylinder"]
 
     # -----------------------------------------------------------------------------------
     # forward kinematics
@@ -309,7 +312,7 @@ class ArmKinematics:
         Falls back to the clipped starting points if none converges. Computed once (cached).
         """
         if self._reference_seeds is None or len(self._reference_seeds) != count:
-            home = np.clip(home_rad(self.scenario), self.q_lo, self.q_hi)
+            home = np.clip(np.radians(np.array(self.robot.home_deg, dtype=float)), self.q_lo, self.q_hi)
             offsets_deg = ((0, 0, 0, 0, 0, 0, 0), (0, 0, 0, 0, 0, 0, -90), (0, 0, 0, 0, 0, 0, 90),
                            (45, 0, -45, 0, 0, 0, 0), (-45, 0, 45, 0, 0, 0, 0), (0, 20, 0, 40, 0, -30, 0),
                            (0, 0, 0, 0, 90, 0, 0), (0, 0, 0, 0, -90, 0, 0), (0, -20, 0, -30, 0, 40, 0),
@@ -326,3 +329,8 @@ class ArmKinematics:
             chosen = _farthest_points(np.array(pool), home, count)
             self._reference_seeds = tuple(pool[i].copy() for i in chosen)
         return self._reference_seeds
+
+
+def kinematics_for(scenario: Scenario, limit_margin_rad: float = 1e-3) -> ArmKinematics:
+    """The ``ArmKinematics`` of a whole scenario: its ``lab``, ``robot`` and ``payload``."""
+    return ArmKinematics(scenario.lab, scenario.robot, scenario.payload, limit_margin_rad)

@@ -94,7 +94,7 @@ class ViewSearch:
     """
 
     def __init__(self, scenario: Scenario, grid: SearchGrid,
-                 is_valid_many: Callable[[np.ndarray], np.ndarray],
+                 is_valid_many: Callable[..., np.ndarray],
                  links_clear: Optional[Callable[[tuple, np.ndarray], np.ndarray]] = None):
         lab = scenario.lab
         base = base_transform(lab.robot_base_xyz_m, math.radians(lab.robot_base_yaw_deg))

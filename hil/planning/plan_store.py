@@ -77,7 +77,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Optional, cast
 
 import numpy as np
 
@@ -533,7 +533,9 @@ def load_plan_file(path: "str | Path", expected_env_id: Optional[str] = None,
                             _array(path, pc["waypoints"], np.float64, f"pieces[{k}].waypoints"),
                             tuple(_array(path, pc["durations_s"], np.float64, f"pieces[{k}].durations_s").tolist()),
                             pc["method"]))
-    plan = Plan(env_id=env_id, request_id=req_id, created=meta.get("created"), kind=meta.get("kind"),
+    # the four strings are as read; check_plan below rejects any that is not one
+    plan = Plan(env_id=cast(str, env_id), request_id=cast(str, req_id), created=cast(str, meta.get("created")),
+                kind=cast(str, meta.get("kind")),
                 directions=_array(path, data["directions"], np.float64, "directions", 3),
                 pixels=_array(path, data["pixels"], np.int64, "pixels"),
                 status=_array(path, data["status"], str, "status"),

@@ -59,12 +59,12 @@ _WORKER: dict = {}
 
 
 def _worker_objects(scenario: Scenario):
-    from hil.planning.ik import ArmKinematics
-    from hil.planning.scene import PlanningScene
+    from hil.planning.ik import kinematics_for
+    from hil.planning.scene import scene_for
 
     if _WORKER.get("scenario") != scenario:  # built once per process and scenario
         _WORKER.clear()
-        _WORKER.update(scenario=scenario, kin=ArmKinematics(scenario), scene=PlanningScene(scenario))
+        _WORKER.update(scenario=scenario, kin=kinematics_for(scenario), scene=scene_for(scenario))
     return _WORKER["kin"], _WORKER["scene"]
 
 
@@ -142,10 +142,10 @@ def _chunks(items: Sequence, n: int) -> list[list]:
 def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool = True,
                      log: Log = print, scene=None) -> PlanResult:
     """Plan (or load from the cache) the acquisition the scenario asks for."""
-    from hil.planning.scene import PlanningScene
+    from hil.planning.scene import scene_for
 
     t0 = time.perf_counter()
-    scene = scene or PlanningScene(scenario)
+    scene = scene or scene_for(scenario)
     env_id = environment_id(scene.describe(), scenario)
     req_id = request_id(scenario)
     cache_dir = Path(scenario.planning.cache_dir)
@@ -228,7 +228,7 @@ def _plan(scenario: Scenario, scene, ids: tuple[str, str], wps, workers: int, po
         clearance[i] = scene.clearance(q_sel[i]) if c is None else c
     plan = Plan(env_id=ids[0], request_id=ids[1], created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 kind=scenario.trajectory.kind, directions=np.array(dirs), pixels=np.array([w.pixel for w in wps]),
-                status=tuple(str(s) for s in status), q=q_all, order=np.array(final_order, dtype=int),
+                status=np.array([str(s) for s in status], dtype=str), q=q_all, order=np.array(final_order, dtype=int),
                 start_q=start_q, pieces=tuple(timed), valid_counts=valid_counts, clearance_m=clearance)
     return plan, timings
 

@@ -20,7 +20,7 @@ What is checked (the paper's "passive collision detection", with the beam as a b
   so its other obstacle pairs are decided once, at construction.
 - self-collision on ``self_collision_pairs()``, every capsule inflated by
   ``planning.self_collision_padding_m`` (so two capsules must keep 2 x that padding apart).
-- the official joint limits of ``limits_for(scenario.robot.model)``, bounds included.
+- the official joint limits of ``limits_for(robot.model)``, bounds included.
 
 Speed. ``is_valid`` runs a numpy forward kinematics (a prefix-product scan: few numpy calls),
 then a broad phase that is exact along the box axes (the capsule's padded bounding box
@@ -43,18 +43,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import TYPE_CHECKING, Iterable, Sequence, cast
 
 import fcl
 import numpy as np
 
+from drivers.config import LabConfig, Payload, PlanningConfig, RobotConfig, Scenario
 from drivers.lab_geometry import LabBox, static_boxes
 from hil.planning.box_model import BoxModelCheck
 from hil.planning.distances import segment_box_dist2, segment_segment_dist2
 from drivers.robot_model import (JOINT_ORIGINS, LINK_CAPSULES, base_transform, capsule_frame, holder_capsules,
                                  holder_primitives, limits_for, self_collision_pairs, transform)
 
-__all__ = ["PlanningScene", "Obstacle", "ArmCapsule", "VARIANTS", "HOLDER_LINK", "BEAM_LINKS"]
+if TYPE_CHECKING:
+    from hil.planning.hull_check import HullNarrowPhase
+
+__all__ = ["PlanningScene", "scene_for", "Obstacle", "ArmCapsule", "VARIANTS", "HOLDER_LINK", "BEAM_LINKS"]
 
 #: Scene variants (``planning.scene``).
 VARIANTS = ("full", "table_only", "table_only_no_beam")
@@ -124,6 +128,11 @@ def _fcl_tf(t: np.ndarray) -> fcl.Transform:
     return fcl.Transform(t[:3, :3], t[:3, 3])
 
 
+def _xyz(v: Iterable) -> tuple[float, float, float]:
+    """A 3-vector (size, centre, end point) as a tuple of floats."""
+    return cast("tuple[float, float, float]", tuple(map(float, v)))
+
+
 def _unique_triples(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The distinct (a, b, c) of three non-negative int arrays (b, c < 64), sorted."""
     key = np.unique((np.asarray(a, dtype=np.int64) << 12) | (np.asarray(b, dtype=np.int64) << 6)
@@ -137,10 +146,12 @@ class PlanningScene:
     """Collision-checking scene of the arm (capsules) in the lab for one scenario.
 
     Args:
-        scenario: the ``drivers.config.Scenario`` (lab geometry, holder, sample, robot model,
-            planning paddings).
-        variant: "full", "table_only" or "table_only_no_beam"; default
-            ``scenario.planning.scene``.
+        planning: the paddings, the beam size, the link geometry, the box-model check and the
+            default variant (``planning.scene``).
+        lab: the lab geometry and the robot base pose.
+        robot: the robot model (its official joint limits).
+        payload: the holder and sample (the holder's capsules).
+        variant: "full", "table_only" or "table_only_no_beam"; default ``planning.scene``.
         extra_boxes: further axis-aligned obstacle boxes (lab frame, e.g. a fixture or a test
             obstacle), added to every variant and checked against every link, the base included.
         beam: False leaves the beam box out of the obstacles (the physical objects only: what
@@ -152,22 +163,23 @@ class PlanningScene:
     Not thread-safe (the fcl objects are moved in place): one scene per thread or process.
     """
 
-    def __init__(self, scenario, variant: str | None = None, extra_boxes: Sequence[LabBox] = (), beam: bool = True):
-        variant = scenario.planning.scene if variant is None else variant
+    def __init__(self, planning: PlanningConfig, lab: LabConfig, robot: RobotConfig, payload: Payload,
+                 variant: str | None = None, extra_boxes: Sequence[LabBox] = (), beam: bool = True):
+        variant = planning.scene if variant is None else variant
         if variant not in VARIANTS:
             raise ValueError(f"planning scene variant {variant!r}: unknown, allowed: {', '.join(VARIANTS)}")
         self.variant = variant
-        self.scenario = scenario
+        self.planning, self.lab, self.robot, self.payload = planning, lab, robot, payload
         #: the extra obstacle boxes it was built with
         self.extra_boxes: tuple[LabBox, ...] = tuple(extra_boxes)
-        pl, lab = scenario.planning, scenario.lab
+        pl = planning
         self.link_padding_m = float(pl.link_padding_m)
         #: the box's own self-collision model, also kept clear (planning.box_model_check), or None
-        self.box_model = (BoxModelCheck(lab, scenario.holder, scenario.sample, pl.box_model_distance_m)
+        self.box_model = (BoxModelCheck(lab, payload, pl.box_model_distance_m)
                           if pl.box_model_check else None)
         self.self_collision_padding_m = float(pl.self_collision_padding_m)
-        self.robot_model = scenario.robot.model
-        lim = limits_for(scenario.robot.model)
+        self.robot_model = robot.model
+        lim = limits_for(robot.model)
         self.q_min = np.array(lim.q_min, dtype=float)
         self.q_max = np.array(lim.q_max, dtype=float)
         self.base = base_transform(lab.robot_base_xyz_m, math.radians(lab.robot_base_yaw_deg))
@@ -183,8 +195,7 @@ class PlanningScene:
         for b in static_boxes(lab):
             if variant == "full" or b.kind == "table":
                 links = TABLE_LINKS if b.kind == "table" else ALL_LINKS
-                obstacles.append(Obstacle(b.name, b.kind, tuple(map(float, b.size_m)),
-                                          tuple(map(float, b.centre_m)), links, pad))
+                obstacles.append(Obstacle(b.name, b.kind, _xyz(b.size_m), _xyz(b.centre_m), links, pad))
         if variant in ("full", "table_only") and beam:
             obstacles.append(self.beam)
         names = {o.name for o in obstacles}
@@ -192,8 +203,7 @@ class PlanningScene:
             if b.name in names:
                 raise ValueError(f"extra box {b.name!r}: the scene already has an object of that name")
             names.add(b.name)
-            obstacles.append(Obstacle(b.name, b.kind, tuple(map(float, b.size_m)), tuple(map(float, b.centre_m)),
-                                      ALL_LINKS, pad))
+            obstacles.append(Obstacle(b.name, b.kind, _xyz(b.size_m), _xyz(b.centre_m), ALL_LINKS, pad))
         self.obstacles: tuple[Obstacle, ...] = tuple(obstacles)
 
         # -- the arm -------------------------------------------------------------------
@@ -201,11 +211,9 @@ class PlanningScene:
         for link in sorted(LINK_CAPSULES):
             items = LINK_CAPSULES[link]
             for i, (p0, p1, r) in enumerate(items):
-                caps.append(ArmCapsule(f"link{link}_capsule{i}", link, tuple(map(float, p0)),
-                                       tuple(map(float, p1)), float(r)))
-        for i, (p0, p1, r) in enumerate(holder_capsules(scenario.holder, scenario.sample)):
-            caps.append(ArmCapsule(f"holder_capsule{i}", HOLDER_LINK, tuple(map(float, p0)),
-                                   tuple(map(float, p1)), float(r)))
+                caps.append(ArmCapsule(f"link{link}_capsule{i}", link, _xyz(p0), _xyz(p1), float(r)))
+        for i, (p0, p1, r) in enumerate(holder_capsules(payload.holder, payload.sample)):
+            caps.append(ArmCapsule(f"holder_capsule{i}", HOLDER_LINK, _xyz(p0), _xyz(p1), float(r)))
         self.capsules: tuple[ArmCapsule, ...] = tuple(caps)
         n = len(caps)
         self._cap_link = np.array([c.link for c in caps])
@@ -251,13 +259,13 @@ class PlanningScene:
         self._fc_bare = capsule_objects(radius)
         self._fc_box = [self._box_object(o) for o in self.obstacles]
         #: the exact narrow phase (planning.link_geometry = "hulls"), or None (capsules only)
-        self.hulls = None
+        self.hulls: HullNarrowPhase | None = None
         if hulls:
             from hil.planning.hull_check import HullNarrowPhase
 
             self.hulls = HullNarrowPhase(np.array([o.lo for o in self.obstacles]).reshape(-1, 3),
                                          np.array([o.hi for o in self.obstacles]).reshape(-1, 3),
-                                         holder_primitives(scenario.holder, scenario.sample))
+                                         holder_primitives(payload.holder, payload.sample))
         self._fc_beam = self._box_object(self.beam)
         self._creq = fcl.CollisionRequest()
         self._dreq = fcl.DistanceRequest(enable_signed_distance=True)
@@ -417,29 +425,38 @@ class PlanningScene:
                     return False
         return True
 
+    def _hull_phase(self) -> HullNarrowPhase:
+        """The exact narrow phase; only called with link hulls (the capsules-only scene never needs it)."""
+        if self.hulls is None:
+            raise RuntimeError("PlanningScene: an exact hull check without link hulls (planning.link_geometry "
+                               "is not 'hulls')")
+        return self.hulls
+
     def _exact_obstacles(self, frames: np.ndarray, rows, caps, boxes, bad: np.ndarray) -> None:
         """Exact checks of the (row, capsule, box) entries the capsules could not clear:
         ``bad[row]`` where the link's hulls (the holder's primitives) come closer to the box
         than its padding."""
+        hulls = self._hull_phase()
         r, lk, k = _unique_triples(rows, self._cap_link[caps], boxes)
         pad = np.array([o.padding_m for o in self.obstacles])[k]
-        ok = self.hulls.clear_of_boxes(frames[r, lk], lk, k, pad)
+        ok = hulls.clear_of_boxes(frames[r, lk], lk, k, pad)
         bad[r[~ok]] = True
 
     def _exact_self(self, frames: np.ndarray, qs: np.ndarray, rows, caps_i, caps_j, bad: np.ndarray) -> None:
         """Exact checks of the self pairs the capsules could not clear: ``bad[row]`` where two
         parts (link hulls, the holder's primitives) come closer than the self-collision padding
         (``qs``: the rows' configurations, rad)."""
+        hulls = self._hull_phase()
         rows, li, lj = _unique_triples(rows, self._cap_link[caps_i], self._cap_link[caps_j])
         pad = self.self_collision_padding_m
         p57 = (li == 5) & (lj == 7)
         r = rows[p57]
-        ok = self.hulls.links57_clear(qs[r, 5], qs[r, 6], frames[r, 5], frames[r, 7], pad)
+        ok = hulls.links57_clear(qs[r, 5], qs[r, 6], frames[r, 5], frames[r, 7], pad)
         bad[r[~ok]] = True
         r, li, lj = rows[~p57], li[~p57], lj[~p57]
         fi, fj = frames[r, li], frames[r, lj]
         fi[li == 0] = self.base  # link 0's frame slot holds the identity (its capsules are lab-frame)
-        ok = self.hulls.pairs_clear(fi, li, fj, lj, pad)
+        ok = hulls.pairs_clear(fi, li, fj, lj, pad)
         bad[r[~ok]] = True
 
     def _hot(self, skip_obstacle_links: Sequence[int]) -> tuple:
@@ -698,3 +715,11 @@ class PlanningScene:
     def __repr__(self) -> str:
         return (f"PlanningScene(variant={self.variant!r}, obstacles={[o.name for o in self.obstacles]}, "
                 f"capsules={len(self.capsules)})")
+
+
+def scene_for(scenario: Scenario, variant: str | None = None, extra_boxes: Sequence[LabBox] = (),
+              beam: bool = True) -> PlanningScene:
+    """The ``PlanningScene`` of a whole scenario: its ``planning``, ``lab``, ``robot`` and
+    ``payload``; ``variant``, ``extra_boxes`` and ``beam`` as ``PlanningScene``."""
+    return PlanningScene(scenario.planning, scenario.lab, scenario.robot, scenario.payload, variant,
+                         extra_boxes, beam)

@@ -162,6 +162,8 @@ def reconstruct_cg(stack: Stack, grid: Grid, iterations: int, regularisation: fl
     p = stack.projections
     if outer is not None:
         ostack, ogrid = outer
+        if ostack.weights is None:
+            raise ValueError("cg needs weights (outer pass)")
         oxml = work_dir / "geometry_outer.xml"
         write_rtk_geometry(oxml, [(v, np.eye(4)) for v in ostack.views])
         lam = tikhonov_mm2(regularisation, ostack.views, ogrid.spacing_mm)

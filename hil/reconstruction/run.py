@@ -131,7 +131,7 @@ def _read_usable(run_dir: Path) -> list[str]:
 
 
 def _journal_records(run_dir: Path) -> Optional[list[dict]]:
-    from hil.execution.journal import read_journal
+    from hil.common.journal import read_journal
 
     path = run_dir / "journal.jsonl"
     if not path.is_file():

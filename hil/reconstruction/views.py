@@ -5,7 +5,7 @@ package docstring."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, cast
 
 import numpy as np
 
@@ -106,7 +106,8 @@ class Grid:
         s = float(np.max(hi - lo)) / int(longest)
         n = np.maximum(np.ceil((hi - lo) / s - 1e-9).astype(int), 1)
         origin = 0.5 * (lo + hi) - 0.5 * (n - 1) * s
-        return cls(tuple(int(k) for k in n), s, tuple(float(o) for o in origin))
+        return cls(cast("tuple[int, int, int]", tuple(int(k) for k in n)), s,
+                   cast("tuple[float, float, float]", tuple(float(o) for o in origin)))
 
     def axis_mm(self, i: int) -> np.ndarray:
         """Voxel centres (mm) along axis i (0: x, 1: y, 2: z)."""

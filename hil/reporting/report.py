@@ -216,7 +216,7 @@ def directions_to_lonlat(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return np.arctan2(d[:, 1], d[:, 0]), np.arcsin(np.clip(d[:, 2], -1.0, 1.0))
 
 
-def coverage_map(path: "str | Path", lon_rad: np.ndarray, lat_rad: np.ndarray, status: Sequence[str],
+def coverage_map(path: "str | Path", lon_rad: np.ndarray, lat_rad: np.ndarray, status: "Sequence[str] | np.ndarray",
                  title: str, dpi: int = 150) -> Path:
     """Write a Mollweide coverage map of the way-points as a PNG and return its path.
 
@@ -265,9 +265,9 @@ def coverage_map(path: "str | Path", lon_rad: np.ndarray, lat_rad: np.ndarray, s
         if not n:
             continue
         label, marker, colour, factor, lw = _STYLE[s]
-        kw = {"linewidths": lw} if marker in "x+" else {"linewidths": 0.0}
         ax.scatter(lon[m], lat[m], s=size * factor, marker=marker, c=colour,
-                   label=f"{label}: {n}", zorder=3 if s == "failed" else 2, **kw)
+                   label=f"{label}: {n}", zorder=3 if s == "failed" else 2,
+                   linewidths=lw if marker in "x+" else 0.0)
     ax.set_title(title, pad=14)
     handles, labels = ax.get_legend_handles_labels()
     if handles:

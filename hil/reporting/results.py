@@ -32,7 +32,7 @@ import numpy as np
 
 from drivers.config import Scenario
 from hil.common.atomic import atomic_open, atomic_path, atomic_write_text
-from hil.execution.journal import read_journal
+from hil.common.journal import read_journal
 from hil.imaging.records import calibrated_count, calibrations, image_exposures, lab_from_object, usable_exposures
 from hil.planning.plan_store import Plan
 from hil.reporting.report import PAPER_ROWS, StatsRow, coverage_map, reachability_table, write_csv
@@ -81,7 +81,7 @@ def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geome
         c = cal.get(int(r["exposure"]))
         ok = bool(c and c["ok"])
         p = None
-        if ok:
+        if ok and c is not None:
             obj = lab_from_object(scenario.payload, np.asarray(c["pose"]))
             p = projection_matrix(geometry, obj)
             if int(r["exposure"]) in usable_ids:

@@ -7,7 +7,7 @@ spherical, everything else equal; or takes two existing run directories), keeps 
 number of usable views in both (an even subset of the larger, as the paper matched 900
 circular views to its spherical run), reconstructs both with the same conjugate-gradient
 settings, and compares each with the simulated phantom's ground truth
-(``drivers.factory.ground_truth``) on the same voxel grid:
+(``drivers.registry.ground_truth``) on the same voxel grid:
 
 * RMSE over the whole volume and over the sample's box (brick and absorber, without the
   steel screw heads), 1/mm;
@@ -29,7 +29,7 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
@@ -293,7 +293,7 @@ def compare_runs(runs: dict[str, Path], scenario: Scenario, out_dir: Path, views
     ``out_dir`` and returns the result dict. The reconstruction settings are ``scenario``'s
     (method cg for both), not the runs' own."""
     from drivers.errors import ConfigurationError
-    from drivers.factory import ground_truth
+    from drivers.registry import ground_truth
     from hil.reconstruction import ReconstructionError, load_run, load_scenario_of, reconstruct_run
 
     t0 = time.perf_counter()
@@ -333,7 +333,7 @@ def compare_runs(runs: dict[str, Path], scenario: Scenario, out_dir: Path, views
     log("ground truth on the grid ...")
     truth = truth_volume(mu_at, cfg.size, cfg.spacing_mm)
     m = metrics(volumes, truth, cfg.spacing_mm)
-    result = {"runs": {k: str(v) for k, v in runs.items()}, "usable_views": counts, "views_used": keep,
+    result: dict[str, Any] = {"runs": {k: str(v) for k, v in runs.items()}, "usable_views": counts, "views_used": keep,
               "reconstruction": {"method": "cg", "iterations": cfg.iterations, "regularisation": cfg.regularisation,
                                  "size": cfg.size, "spacing_mm": cfg.spacing_mm},
               "detector": {"spectrum": getattr(scenario.detector, "spectrum", "mono")},

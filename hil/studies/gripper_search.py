@@ -32,7 +32,7 @@ import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -123,14 +123,16 @@ def full_plans(base: Scenario, designs: Sequence[tuple[float, float, float]], pr
 
     cases: list[tuple[str, Scenario, Scenario]] = []
     straight = dataclasses.replace(base.holder, gripper="straight")
-    cases.append(("straight", *(_case(base, straight, k, "straight") for k in ("spherical", "circular"))))
+    cases.append(("straight", _case(base, straight, "spherical", "straight"),
+                  _case(base, straight, "circular", "straight")))
     for leg1, leg2, bend in designs:
         cases.append((f"curved {leg1 * 1000:g}/{leg2 * 1000:g} mm, bend {bend:g} deg",
-                      *(design_scenario(base, leg1, leg2, bend, k) for k in ("spherical", "circular"))))
+                      design_scenario(base, leg1, leg2, bend, "spherical"),
+                      design_scenario(base, leg1, leg2, bend, "circular")))
     rows = []
     for k, (label, sph, cir) in enumerate(cases):
         print(f"[{k + 1}/{len(cases)}] full plans: {label}", flush=True)
-        row = dict(design=label, leg1_mm=None, leg2_mm=None, bend_deg=None)
+        row: dict[str, Any] = dict(design=label, leg1_mm=None, leg2_mm=None, bend_deg=None)
         if sph.holder.gripper == "curved":
             row.update(leg1_mm=sph.holder.curved_leg1_m * 1000, leg2_mm=sph.holder.curved_leg2_m * 1000,
                        bend_deg=sph.holder.curved_bend_deg)

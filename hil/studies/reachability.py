@@ -44,11 +44,10 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
     """Plan (cached plans are reused) and, with ``execute``, run all CASES; write table.txt,
     table.csv and a run directory with journal, report and coverage map per case into
     ``out_dir``; returns the table text."""
-    from drivers.factory import make_arm
-    from hil.execution.acquisition import Acquisition, write_scenario
-    from hil.execution.journal import read_journal
-    from hil.imaging.projections import imaging
     from drivers.errors import ArmError
+    from hil.execution.acquisition import Acquisition, write_scenario
+    from hil.common.journal import read_journal
+    from hil.wiring import run_devices
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -67,9 +66,9 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
         if execute and variant == "full":
             log = lambda s: print("  " + s)  # noqa: E731
             try:
-                with make_arm(sc) as arm, imaging(sc, arm, run_dir, log) as (detector, pool):
-                    Acquisition(sc, plan, arm, run_dir, log=log, progress=progress, detector=detector,
-                                pool=pool).run()
+                with run_devices(sc, run_dir, log, monitor=False) as dev:
+                    Acquisition(sc, plan, dev.arm, run_dir, log=log, progress=progress, detector=dev.detector,
+                                pool=dev.pool).run()
             except ArmError as e:  # the run stopped (fail closed): what it did is journaled, the table goes on
                 stopped.append(f"{gripper} {trajectory}: {e}")
                 print(f"  run stopped: {e}", flush=True)
@@ -132,9 +131,9 @@ def padding_sweep(base: Scenario, out_dir: Path, paddings_m: "tuple[float, ...]"
     import csv
 
     from drivers.errors import ArmError
-    from drivers.factory import make_arm
+    from drivers.registry import make_arm
     from hil.execution.acquisition import Acquisition
-    from hil.execution.journal import read_journal
+    from hil.common.journal import read_journal
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -279,12 +278,12 @@ def unreachable_report(scenario: Scenario, plan, out_dir: Path, sample: int = 40
 
     from hil.planning.analytic_ik import ik_flange_pairs, within_limits
     from hil.planning.ik_search import SearchGrid, ViewSearch
-    from hil.planning.scene import PlanningScene
+    from hil.planning.scene import PlanningScene, scene_for
 
     pl = scenario.planning
-    scene = PlanningScene(scenario)
-    bare = PlanningScene(dataclasses.replace(scenario, planning=dataclasses.replace(
-        pl, link_padding_m=0.0, self_collision_padding_m=0.0)))
+    scene = scene_for(scenario)
+    bare = PlanningScene(dataclasses.replace(pl, link_padding_m=0.0, self_collision_padding_m=0.0),
+                         scenario.lab, scenario.robot, scenario.payload)
     search = ViewSearch(scenario, SearchGrid(pl.ik_roll_step_deg, pl.ik_q7_step_deg), scene.valid_many)
     rng = np.random.default_rng(seed)
     rows = []

@@ -2,7 +2,7 @@
 
 A run that is killed loses nothing already written: every record is written with one
 ``write`` of a complete line, then fsynced. A line cut off by a kill or a crash is skipped on
-reading (it was never a complete record), with a warning on logger ``hil.execution.journal`` naming
+reading (it was never a complete record), with a warning on logger ``hil.common.journal`` naming
 the file and the line; the next ``Journal`` on the file ends that line first, so the next
 record starts on a line of its own. A write that fails (a full disk: ENOSPC) is undone (the
 file is cut back to its last complete record) and raises ``hil.common.atomic.FileWriteError``
@@ -26,7 +26,7 @@ import numpy as np
 
 from hil.common.atomic import write_all, write_error
 
-log = logging.getLogger("hil.execution.journal")
+log = logging.getLogger("hil.common.journal")
 
 
 def _plain(obj: Any) -> Any:
@@ -111,8 +111,8 @@ _NOTED: set = set()
 def read_journal(path: "str | Path") -> list[dict]:
     """Every complete record of a journal. A line that is not a complete record (the last one
     cut off by a kill or a crash, or a damaged one) is skipped, with a warning on logger
-    ``hil.execution.journal`` (once per line and process) naming the file and the line."""
-    out = []
+    ``hil.common.journal`` (once per line and process) naming the file and the line."""
+    out: list[dict] = []
     p = Path(path)
     if not p.exists():
         return out

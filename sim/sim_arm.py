@@ -9,7 +9,6 @@ import numpy as np
 
 from drivers.base import (ArmDriver, ArmState, CollisionBehavior, FaultProgress, MotionResult, RobotMode,
                           StopCondition)
-from drivers.config import Scenario
 from drivers.errors import CommandRejected, MotionAborted, RecoveryFailed, UserStopped
 from drivers.trajectory import JointTrajectory
 
@@ -18,24 +17,26 @@ class SimArmDriver(ArmDriver):
     """Drives ``sim.box.ControllerBox`` in-process; time advances only as commands are fed.
 
     Args:
-        scenario: the run's scenario.
-        lab: an existing ``sim.lab.Lab``; by default one is built from the scenario.
-        record: keep the box's full per-cycle log (tests, short runs).
+        box: the emulated controller box (``sim.box.ControllerBox``) this driver commands.
+        lab: the ``sim.lab.Lab`` the box's contacts and the cameras see; the driver keeps its
+            arm at the box's measured joints.
+        errors: the arm's true kinematics (``sim.arm_accuracy.ArmErrorModel``), for the
+            simulated detector's ground truth.
+        realtime: pace the simulated clock to wall time (``sim.realtime``).
+        own_lab: close ``lab`` with the driver (the builder made it for this driver).
+
+    ``sim.backends.sim_arm`` wires one from a scenario.
     """
 
-    def __init__(self, scenario: Scenario, lab=None, record: bool = False):
-        from sim.box import ControllerBox
-        from sim.lab import Lab
-
-        self._own_lab = lab is None
-        self.lab = Lab(scenario) if lab is None else lab
-        self.box = ControllerBox(scenario, self.lab, record=record)
+    def __init__(self, box, lab, errors, realtime: bool = False, own_lab: bool = False):
+        self._own_lab = bool(own_lab)
+        self.lab = lab
+        self.box = box
         self.lab.set_joint_positions(self.box.q)
-        self.realtime = scenario.sim.realtime
+        self.realtime = bool(realtime)
         self._live: Optional[ArmState] = None  # the cycle a stop condition is looking at
         self._wall0, self._sim0 = time.monotonic(), self.box.time_s
-        from sim.arm_accuracy import ArmErrorModel
-        self.errors = ArmErrorModel.from_scenario(scenario)
+        self.errors = errors
 
     def true_cylinder_pose(self) -> "np.ndarray":
         """SIMULATION ONLY: the 4x4 lab-from-cylinder pose where the holder truly is now (the
