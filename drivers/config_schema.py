@@ -16,6 +16,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
+from drivers.errors import ERROR_INDEX, ERROR_NAMES
+
 
 class ConfigError(ValueError):
     """One or more problems in a scenario; ``problems`` lists them, one line each."""
@@ -64,8 +66,6 @@ def _detector_backend_problem(name: str) -> Optional[str]:
 
 def _reflex_problem(name: str) -> Optional[str]:
     """Why ``name`` is not an error flag name of the box (``drivers.errors.ERROR_NAMES``), or None."""
-    from drivers.errors import ERROR_INDEX, ERROR_NAMES
-
     if name in ERROR_INDEX:
         return None
     close = difflib.get_close_matches(name, ERROR_NAMES, n=1)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.link_geometry import _fcl_transform, hull_fcl, hulls_fingerprint, hulls_of
+from drivers.robot_model import JOINT_ORIGINS, transform
 
 #: Directions (Fibonacci sphere) whose support vertices make a link's coarse vertex set.
 COARSE_DIRECTIONS = 256
@@ -88,8 +89,6 @@ PAIR_TABLE_Q7 = (-3.10, 3.10)
 
 def link7_in_link5(q6: float, q7: float) -> np.ndarray:
     """4x4 pose of link 7's frame in link 5's frame at joint positions q6, q7 (rad)."""
-    from drivers.robot_model import JOINT_ORIGINS, transform
-
     def rz(q: float) -> np.ndarray:
         t = np.eye(4)
         t[:2, :2] = [[math.cos(q), -math.sin(q)], [math.sin(q), math.cos(q)]]
@@ -115,8 +114,6 @@ class PairTable:
 
 
 def _pair_rho() -> tuple[float, float]:
-    from drivers.robot_model import JOINT_ORIGINS
-
     v7 = np.concatenate([h.vertices for h in hulls_of(7)])
     rho7 = float(np.hypot(v7[:, 0], v7[:, 1]).max())
     # link 7's points in link 6's frame: joint 7's origin plus a point within |v| of it

@@ -100,7 +100,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from drivers.robot_model import rpy_matrix
+from drivers.robot_model import forward_kinematics, rpy_matrix
 
 #: Number of arm links described here (link0 = the base .. link7).
 LINK_COUNT = 8
@@ -451,8 +451,6 @@ class ArmHulls:
 
     def at(self, q: Sequence[float], base: np.ndarray | None = None) -> list:
         """Place the pieces at configuration ``q`` (7,), rad (``base``: lab-from-base 4x4)."""
-        from drivers.robot_model import forward_kinematics
-
         return self.place(forward_kinematics(np.asarray(q, dtype=float), base))
 
     def objects_of(self, link: int) -> list:

@@ -263,22 +263,3 @@ def self_collision_pairs() -> tuple[tuple[int, int], ...]:
 def home_rad(scenario: "Scenario") -> np.ndarray:
     """The scenario's home configuration, rad."""
     return np.radians(np.array(scenario.robot.home_deg, dtype=float))
-
-
-def kinematic_urdf(scenario: "Scenario") -> str:
-    """A minimal URDF text of the arm with the holder frames, for kinematics (pinocchio):
-    ``drivers.urdf.arm_urdf(scenario.robot.model, scenario.payload)``.
-
-    Links ``panda_link0`` (the base, root) .. ``panda_link8`` (the flange); revolute joints
-    ``panda_joint1..7`` with the ``JOINT_ORIGINS``, axis z, and ``<limit>`` = the official
-    position, velocity and torque limits of ``limits_for(scenario.robot.model)`` (not the
-    0.0698 rad wider values of the stock URDF); fixed ``panda_joint8`` to the flange and
-    fixed joints to the frames ``holder_cylinder`` and ``sample_centre`` of
-    ``holder_frames`` on ``panda_link8``. The base pose in the lab is not in the file (the
-    root is link0): place it with ``base_transform``. No meshes, no collision geometry;
-    every arm link has a small placeholder inertial (0.1 kg, 1e-3 kg m^2), not for dynamics.
-    Lengths in m, angles in rad, numbers written with full double precision.
-    """
-    from drivers.urdf import arm_urdf  # local: drivers.urdf imports this module
-
-    return arm_urdf(scenario.robot.model, scenario.payload)

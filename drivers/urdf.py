@@ -1,7 +1,7 @@
 """The one URDF writer of the arm with its payload (the holder and the sample).
 
-Two consumers, one text: the application's kinematics (pinocchio in ``hil``, through
-``drivers.robot_model.kinematic_urdf``, placeholder inertials) and the FCI emulator's
+Two consumers, one text: the application's kinematics (pinocchio in ``hil.planning.ik``,
+placeholder inertials) and the FCI emulator's
 GetRobotModel answer (``sim.fci.description.franka_urdf``, libfranka's naming and tags,
 the simulated lab's stock inertials passed in as data: ``drivers`` never imports ``sim`` or
 pybullet). Both have the same kinematics: ``JOINT_ORIGINS``, the official limits of

@@ -120,6 +120,8 @@ def _load(args: argparse.Namespace) -> Scenario:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    # local, in every command: each imports its stage when it runs, so `hil --help` and
+    # `hil config` load none of them (no pinocchio, ompl, open3d, cv2, itk)
     from drivers.registry import make_arm
     from hil.execution.demo import run_demo
 
@@ -291,9 +293,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
 def _cmd_compare(args: argparse.Namespace) -> int:
     import time
 
-    from hil.execution.acquisition import new_run_dir, write_scenario
-    from hil.studies.compare import CompareError, compare_runs
     from hil.reconstruction import ReconstructionError
+    from hil.studies.compare import CompareError, compare_runs
 
     scenario = _load(args)
     if args.views < 0:
@@ -301,6 +302,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if args.runs:
         runs = {"circular": args.runs[0], "spherical": args.runs[1]}
     else:
+        from hil.execution.acquisition import new_run_dir, write_scenario  # only when it runs them
+
         runs = {}
         for kind in ("circular", "spherical"):
             sc = load_scenario(args.config, tuple(args.overrides) + (f"trajectory.kind='{kind}'",))

@@ -146,7 +146,7 @@ def test_the_coarse_vertices_bound_the_link():
                                     {"gripper": "curved", "curved_leg1_m": 0.12, "curved_leg2_m": 0.05,
                                      "curved_bend_deg": 120.0}])
 def test_holder_primitives_are_the_labs_and_inside_the_capsules(holder):
-    from sim.lab import _holder_parts
+    from sim.lab_urdf import _holder_parts
 
     gripper = holder["gripper"]
     sc = scenario_from_dict({"holder": holder})

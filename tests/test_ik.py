@@ -1,4 +1,4 @@
-"""The kinematic URDF (drivers.robot_model.kinematic_urdf) and the way-point IK (hil.planning.ik).
+"""The kinematic URDF (drivers.urdf.arm_urdf) and the way-point IK (hil.planning.ik).
 
 Every IK result is checked with drivers.robot_model.forward_kinematics, an implementation
 independent of pinocchio: the sample centre must sit at the isocentre and the beam must
@@ -16,8 +16,8 @@ import pinocchio as pin
 import pytest
 
 from drivers.config import Scenario, TrajectoryConfig
-from drivers.robot_model import (JOINT_ORIGINS, base_transform, forward_kinematics, holder_frames, kinematic_urdf,
-                                 limits_for, transform)
+from drivers.robot_model import base_transform, forward_kinematics, holder_frames, limits_for
+from drivers.urdf import arm_urdf
 from hil.planning.ik import DUPLICATE_RAD, ArmKinematics, kinematics_for
 from hil.planning.sampling import lab_from_sample_rotation, sample_waypoints
 
@@ -69,7 +69,7 @@ def _independent_view_error(scenario: Scenario, q: np.ndarray, direction: np.nda
 @pytest.mark.parametrize("model", ["panda", "fr3"])
 def test_kinematic_urdf_parses_with_seven_joints_and_the_official_limits(model):
     s = dataclasses.replace(Scenario(), robot=dataclasses.replace(Scenario().robot, model=model))
-    text = kinematic_urdf(s)
+    text = arm_urdf(s.robot.model, s.payload)
     root = ET.fromstring(text)
     assert [l.get("name") for l in root.iter("link")][:9] == [f"panda_link{k}" for k in range(9)]
     assert not list(root.iter("mesh"))
@@ -90,7 +90,7 @@ def test_kinematic_urdf_parses_with_seven_joints_and_the_official_limits(model):
 def test_kinematic_urdf_holder_frames_equal_holder_frames(scenario):
     """The fixed frames on the flange reproduce holder_frames (the curved gripper's
     cylinder is turned by pitch pi/2, the gimbal case of URDF rpy); 1e-12 is round-off."""
-    m = pin.buildModelFromXML(kinematic_urdf(scenario))
+    m = pin.buildModelFromXML(arm_urdf(scenario.robot.model, scenario.payload))
     d = m.createData()
     pin.framesForwardKinematics(m, d, np.zeros(7))
     flange = d.oMf[m.getFrameId("panda_link8")]

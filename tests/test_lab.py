@@ -15,7 +15,8 @@ import pytest
 from drivers.config import HolderConfig, RobotConfig, Scenario
 from drivers.robot_model import (forward_kinematics, holder_frames, home_rad, limits_for,
                                  transform)
-from sim.lab import PANDA_URDF, Contact, Lab
+from sim.lab import Contact, Lab
+from sim.lab_urdf import PANDA_URDF
 from sim.backends import lab_for
 from tests.labs import lab_base
 

@@ -54,3 +54,14 @@ def test_hil_and_driver_interfaces_do_not_load_pybullet_at_run_time():
             "assert not bad, bad")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_no_module_of_the_product_is_longer_than_700_lines():
+    """A module that outgrows 700 lines gets split by concern (issue 13)."""
+    long = []
+    for pkg in ("hil", "drivers", "sim", "safety"):
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            n = len(path.read_text(encoding="utf-8").splitlines())
+            if n > 700:
+                long.append(f"{path.relative_to(ROOT)}: {n} lines")
+    assert not long, "split these by concern:\n" + "\n".join(long)

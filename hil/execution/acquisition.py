@@ -46,9 +46,14 @@ from drivers.base import ArmDriver, FaultProgress, FiredFault, RobotMode
 from drivers.config import Scenario
 from drivers.errors import ArmError, MotionAborted, RecoveryFailed, UserStopped
 from drivers.robot_model import home_rad, limits_for
+from hil.common.atomic import atomic_write_text
+from hil.planning.ik import kinematics_for
 from hil.common.journal import Journal, read_journal
 from hil.planning.plan_store import Plan
 from hil.common.progress import Progress
+from hil.imaging.projections import write_projection
+from hil.planning.scene import PlanningScene, scene_for
+from hil.planning.segments import plan_segment
 from hil.planning.timing import time_path
 
 Log = Callable[[str], None]
@@ -105,8 +110,6 @@ def new_run_dir(scenario: Scenario) -> Path:
 def write_scenario(scenario: Scenario, path: Path) -> None:
     """The effective scenario (after --set overrides) as TOML, so a resume uses the same.
     Written atomically (``hil.common.atomic``: never half a file, even on a full disk)."""
-    from hil.common.atomic import atomic_write_text
-
     atomic_write_text(path, tomli_w.dumps(_tomlable(dataclasses.asdict(scenario))))
 
 
@@ -141,9 +144,6 @@ class Acquisition:
 
     def __init__(self, scenario: Scenario, plan: Plan, arm: ArmDriver, run_dir: Path, scene=None,
                  log: Log = print, progress: bool = True, guard=None, detector=None, pool=None):
-        from hil.planning.ik import kinematics_for
-        from hil.planning.scene import scene_for
-
         self.scenario, self.plan, self.arm, self.run_dir = scenario, plan, arm, Path(run_dir)
         self.scene = scene or scene_for(scenario)
         self.kin = kinematics_for(scenario)
@@ -316,8 +316,6 @@ class Acquisition:
         """A planned path q0 -> q1 (rad) in ``scene`` (default: the run's), or None. With
         ``tries`` > 1, a failed query is repeated with a new seed and twice the RRTConnect
         budget (iterations and wall-clock safety net) each time."""
-        from hil.planning.segments import plan_segment
-
         planning = self.scenario.planning
         for k in range(tries):
             self._live_seed += 1
@@ -394,8 +392,6 @@ class Acquisition:
     def _scene_with(self, beam: bool = True, **planning):
         """The run's planning scene with these ``planning`` settings, and without the beam box
         for ``beam=False`` (built once each)."""
-        from hil.planning.scene import PlanningScene
-
         cache = self.__dict__.setdefault("_scenes", {})
         key = (beam, *sorted(planning.items()))
         if key not in cache:
@@ -417,8 +413,6 @@ class Acquisition:
                       motions=self._motions)
         name = None
         if self.detector is not None:
-            from hil.imaging.projections import write_projection
-
             index = self._next_exposure
             reported = self.kin.cylinder_pose(st.q)
             exp = self.detector.expose(st.time_s, reported, exposure_s, index=index)

@@ -33,6 +33,8 @@ from typing import TYPE_CHECKING, Callable, Iterator, Optional
 import numpy as np
 
 from drivers.config import Scenario
+from drivers.detector import ConeBeamGeometry
+from hil.common.journal import _plain
 from hil.common.workers import exit_with_parent
 
 if TYPE_CHECKING:
@@ -62,8 +64,6 @@ def write_projection(run_dir: Path, index: int, image: np.ndarray, meta: dict, n
     temporary name, then renamed: a kill never leaves half a file under the final name).
     Returns the name relative to ``run_dir``."""
     import tifffile
-
-    from hil.common.journal import _plain
 
     name = projection_name(index) if name is None else name
     path = Path(run_dir) / name
@@ -108,8 +108,6 @@ def save_geometry(run_dir: Path, geometry) -> None:
 
 def load_geometry(run_dir: Path):
     """The ``ConeBeamGeometry`` saved by ``save_geometry``, or None if the run has none."""
-    from drivers.detector import ConeBeamGeometry
-
     path = Path(run_dir) / GEOMETRY_FILE
     if not path.exists():
         return None
@@ -126,6 +124,8 @@ _CALIBRATOR = None
 
 def _init_worker(scenario: Scenario, geometry, parent: int) -> None:
     global _CALIBRATOR
+    # local (also below): cv2 only where images are calibrated; `hil reconstruct` and
+    # `hil compare` import this module just to read them
     from hil.imaging.calibration import HelixCalibrator
 
     exit_with_parent(parent)  # a killed run must not leave workers behind
@@ -142,7 +142,7 @@ def result_fields(result) -> dict:
 
 def _calibrate_file(path: str, reported_pose: np.ndarray, calibrator=None) -> dict:
     """Calibrate one saved projection; never raises for a bad image (the reason says why)."""
-    from hil.imaging.calibration import ImageError
+    from hil.imaging.calibration import ImageError  # local: cv2 (see _init_worker)
 
     cal = calibrator or _CALIBRATOR
     if cal is None:
@@ -185,7 +185,7 @@ class CalibrationPool:
             self._in_line()
 
     def _in_line(self) -> None:
-        from hil.imaging.calibration import HelixCalibrator
+        from hil.imaging.calibration import HelixCalibrator  # local: cv2 (see _init_worker)
 
         self._calibrator = HelixCalibrator.from_scenario(self._scenario, self._geometry)
 
@@ -302,6 +302,8 @@ def take_flats(detector, run_dir: Path, count: int, exposure_s: float, time_s: f
 def _start_flats(scenario: Scenario, arm, detector, run_dir: Path, log: Callable[[str], None]) -> None:
     """The flat fields at the start of imaging, if the holder is out of the beam where the
     joint sensors say the arm is (at the home pose it is); otherwise none, said so."""
+    # local: pinocchio and healpy, which `hil reconstruct`, `hil report` and the spawned
+    # calibration workers (they import this module) do not need
     from hil.planning.ik import kinematics_for
 
     try:

@@ -7,8 +7,7 @@ angles in rad, joint positions (7,) in rad ordered J1..J7. The sample frame is t
 frame, reached when the lab-from-sample rotation R has ``R @ d = e_x`` (see
 ``hil.planning.sampling``), with the roll about the beam axis free.
 
-The arm is a pinocchio model of ``drivers.urdf.arm_urdf`` (the text of
-``drivers.robot_model.kinematic_urdf``), its base placed at
+The arm is a pinocchio model of ``drivers.urdf.arm_urdf`` (placeholder inertials), its base placed at
 ``lab.robot_base_xyz_m`` / ``lab.robot_base_yaw_deg``, so ``data.oMf`` and ``data.oMi`` are
 lab-frame poses. ``solve`` is a 6-D closed-loop IK (Levenberg-Marquardt damped least
 squares on the SE(3) log error in the sample frame, exact with ``Jlog6``); joints are kept

@@ -32,10 +32,14 @@ import numpy as np
 from drivers.config import Scenario
 from drivers.robot_model import home_rad, limits_for
 from hil.planning.identifiers import environment_id, request_id
+from hil.planning.ik import kinematics_for
+from hil.planning.ik_search import SearchGrid, ViewSearch, diverse
 from hil.planning.ordering import choose_candidates, optimised_order
 from hil.planning.plan_store import Piece, Plan, load_plan, save_plan
 from hil.common.progress import Progress
 from hil.planning.sampling import sample_waypoints
+from hil.planning.scene import scene_for
+from hil.planning.segments import plan_segment
 from hil.planning.timing import time_path_segments
 from hil.common.workers import exit_with_parent
 
@@ -59,9 +63,6 @@ _WORKER: dict = {}
 
 
 def _worker_objects(scenario: Scenario):
-    from hil.planning.ik import kinematics_for
-    from hil.planning.scene import scene_for
-
     if _WORKER.get("scenario") != scenario:  # built once per process and scenario
         _WORKER.clear()
         _WORKER.update(scenario=scenario, kin=kinematics_for(scenario), scene=scene_for(scenario))
@@ -78,8 +79,6 @@ def _ik_chunk(args) -> list[tuple[np.ndarray, int]]:
     out: list[tuple[np.ndarray, int]] = []
     prev: list[np.ndarray] = []
     if pc.ik_search == "complete":
-        from hil.planning.ik_search import SearchGrid, ViewSearch, diverse
-
         grids = (SearchGrid(pc.ik_candidate_roll_step_deg, pc.ik_candidate_q7_step_deg),
                  SearchGrid(pc.ik_roll_step_deg, pc.ik_q7_step_deg))
         searches = [ViewSearch(scenario, g, scene.valid_many, scene.links_clear) for g in grids]
@@ -111,8 +110,6 @@ def ik_for_directions(scenario: Scenario, directions) -> list[tuple[np.ndarray, 
 
 def _segment_chunk(args) -> list:
     """Per job (q0, q1, seed): ((waypoints, method) or None, the clearance of q1 in m)."""
-    from hil.planning.segments import plan_segment
-
     scenario, jobs = args
     _, scene = _worker_objects(scenario)
     res = []
@@ -142,8 +139,6 @@ def _chunks(items: Sequence, n: int) -> list[list]:
 def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool = True,
                      log: Log = print, scene=None) -> PlanResult:
     """Plan (or load from the cache) the acquisition the scenario asks for."""
-    from hil.planning.scene import scene_for
-
     t0 = time.perf_counter()
     scene = scene or scene_for(scenario)
     env_id = environment_id(scene.describe(), scenario)
@@ -244,8 +239,6 @@ def chain_segments(scenario: Scenario, scene, order: Sequence[int], cands: Seque
     i+2 (the paper's rule). ``q_sel`` (way-point -> chosen configuration) is updated when
     another candidate is taken. Returns the pieces in visiting order (durations not yet set).
     """
-    from hil.planning.segments import plan_segment
-
     first = list(first) if first is not None else [None] * len(order)
 
     pieces: list[Piece] = []

@@ -42,8 +42,7 @@ enters a box. Tests check that ``is_valid``, ``valid_many`` and ``first_collisio
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Iterable, Sequence, cast
+from typing import TYPE_CHECKING, Iterable, Sequence
 
 import fcl
 import numpy as np
@@ -52,6 +51,8 @@ from drivers.config import LabConfig, Payload, PlanningConfig, RobotConfig, Scen
 from drivers.lab_geometry import LabBox, static_boxes
 from hil.planning.box_model import BoxModelCheck
 from hil.planning.distances import segment_box_dist2, segment_segment_dist2
+from hil.planning.scene_objects import (ALL_LINKS, BEAM_LINKS, HOLDER_LINK, HULL_EXTRA_PAIRS, TABLE_LINKS, VARIANTS,
+                                        ArmCapsule, Obstacle, unique_triples, as_xyz)
 from drivers.robot_model import (JOINT_ORIGINS, LINK_CAPSULES, base_transform, capsule_frame, holder_capsules,
                                  holder_primitives, limits_for, self_collision_pairs, transform)
 
@@ -60,64 +61,8 @@ if TYPE_CHECKING:
 
 __all__ = ["PlanningScene", "scene_for", "Obstacle", "ArmCapsule", "VARIANTS", "HOLDER_LINK", "BEAM_LINKS"]
 
-#: Scene variants (``planning.scene``).
-VARIANTS = ("full", "table_only", "table_only_no_beam")
-#: Link index of the holder (its capsules are on the flange frame).
-HOLDER_LINK = 8
-#: Links that may not enter the beam box.
-BEAM_LINKS = tuple(range(1, 8))
-#: Links checked against the table (the base, link 0, stands on it).
-TABLE_LINKS = tuple(range(1, 9))
-ALL_LINKS = tuple(range(0, 9))
-
 _CHUNK = 256  # configurations per valid_many batch in segment_valid
-#: Link pairs two apart that the exact geometry checks as well (8 = holder): the capsules of
-#: links 5 and 7 overlap in a third of all configurations while the link hulls stay apart, so
-#: the capsule model had to leave the pair out. The other pairs two apart ((0, 2) .. (4, 6))
-#: stay out: their hulls stay at least 59 mm apart over the joint limits (tested on a grid of
-#: the two joints between them).
-HULL_EXTRA_PAIRS = ((5, 7), (6, 8))
 _EPS = 1e-12
-
-
-@dataclass(frozen=True)
-class Obstacle:
-    """An axis-aligned box obstacle in the lab frame.
-
-    ``size_m`` full extents (x, y, z) and ``centre_m``, m; ``links``: the link indices that
-    may not touch it (8 = holder); ``padding_m``: inflation of the arm's capsules against it.
-    """
-
-    name: str
-    kind: str
-    size_m: tuple[float, float, float]
-    centre_m: tuple[float, float, float]
-    links: tuple[int, ...]
-    padding_m: float
-
-    @property
-    def lo(self) -> np.ndarray:
-        return np.asarray(self.centre_m, dtype=float) - 0.5 * np.asarray(self.size_m, dtype=float)
-
-    @property
-    def hi(self) -> np.ndarray:
-        return np.asarray(self.centre_m, dtype=float) + 0.5 * np.asarray(self.size_m, dtype=float)
-
-
-@dataclass(frozen=True)
-class ArmCapsule:
-    """One capsule of the arm: end points ``p0_m``, ``p1_m`` in link ``link``'s frame (8: the
-    holder, on the flange frame), m; ``radius_m`` unpadded, m."""
-
-    name: str
-    link: int
-    p0_m: tuple[float, float, float]
-    p1_m: tuple[float, float, float]
-    radius_m: float
-
-    @property
-    def length_m(self) -> float:
-        return float(np.linalg.norm(np.subtract(self.p1_m, self.p0_m)))
 
 
 def _link_name(link: int) -> str:
@@ -126,18 +71,6 @@ def _link_name(link: int) -> str:
 
 def _fcl_tf(t: np.ndarray) -> fcl.Transform:
     return fcl.Transform(t[:3, :3], t[:3, 3])
-
-
-def _xyz(v: Iterable) -> tuple[float, float, float]:
-    """A 3-vector (size, centre, end point) as a tuple of floats."""
-    return cast("tuple[float, float, float]", tuple(map(float, v)))
-
-
-def _unique_triples(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The distinct (a, b, c) of three non-negative int arrays (b, c < 64), sorted."""
-    key = np.unique((np.asarray(a, dtype=np.int64) << 12) | (np.asarray(b, dtype=np.int64) << 6)
-                    | np.asarray(c, dtype=np.int64))
-    return key >> 12, (key >> 6) & 63, key & 63
 
 
 # ---------------------------------------------------------------------------------------
@@ -195,7 +128,7 @@ class PlanningScene:
         for b in static_boxes(lab):
             if variant == "full" or b.kind == "table":
                 links = TABLE_LINKS if b.kind == "table" else ALL_LINKS
-                obstacles.append(Obstacle(b.name, b.kind, _xyz(b.size_m), _xyz(b.centre_m), links, pad))
+                obstacles.append(Obstacle(b.name, b.kind, as_xyz(b.size_m), as_xyz(b.centre_m), links, pad))
         if variant in ("full", "table_only") and beam:
             obstacles.append(self.beam)
         names = {o.name for o in obstacles}
@@ -203,7 +136,7 @@ class PlanningScene:
             if b.name in names:
                 raise ValueError(f"extra box {b.name!r}: the scene already has an object of that name")
             names.add(b.name)
-            obstacles.append(Obstacle(b.name, b.kind, _xyz(b.size_m), _xyz(b.centre_m), ALL_LINKS, pad))
+            obstacles.append(Obstacle(b.name, b.kind, as_xyz(b.size_m), as_xyz(b.centre_m), ALL_LINKS, pad))
         self.obstacles: tuple[Obstacle, ...] = tuple(obstacles)
 
         # -- the arm -------------------------------------------------------------------
@@ -211,9 +144,9 @@ class PlanningScene:
         for link in sorted(LINK_CAPSULES):
             items = LINK_CAPSULES[link]
             for i, (p0, p1, r) in enumerate(items):
-                caps.append(ArmCapsule(f"link{link}_capsule{i}", link, _xyz(p0), _xyz(p1), float(r)))
+                caps.append(ArmCapsule(f"link{link}_capsule{i}", link, as_xyz(p0), as_xyz(p1), float(r)))
         for i, (p0, p1, r) in enumerate(holder_capsules(payload.holder, payload.sample)):
-            caps.append(ArmCapsule(f"holder_capsule{i}", HOLDER_LINK, _xyz(p0), _xyz(p1), float(r)))
+            caps.append(ArmCapsule(f"holder_capsule{i}", HOLDER_LINK, as_xyz(p0), as_xyz(p1), float(r)))
         self.capsules: tuple[ArmCapsule, ...] = tuple(caps)
         n = len(caps)
         self._cap_link = np.array([c.link for c in caps])
@@ -437,7 +370,7 @@ class PlanningScene:
         ``bad[row]`` where the link's hulls (the holder's primitives) come closer to the box
         than its padding."""
         hulls = self._hull_phase()
-        r, lk, k = _unique_triples(rows, self._cap_link[caps], boxes)
+        r, lk, k = unique_triples(rows, self._cap_link[caps], boxes)
         pad = np.array([o.padding_m for o in self.obstacles])[k]
         ok = hulls.clear_of_boxes(frames[r, lk], lk, k, pad)
         bad[r[~ok]] = True
@@ -447,7 +380,7 @@ class PlanningScene:
         parts (link hulls, the holder's primitives) come closer than the self-collision padding
         (``qs``: the rows' configurations, rad)."""
         hulls = self._hull_phase()
-        rows, li, lj = _unique_triples(rows, self._cap_link[caps_i], self._cap_link[caps_j])
+        rows, li, lj = unique_triples(rows, self._cap_link[caps_i], self._cap_link[caps_j])
         pad = self.self_collision_padding_m
         p57 = (li == 5) & (lj == 7)
         r = rows[p57]
@@ -568,7 +501,7 @@ class PlanningScene:
             if self.hulls is None:
                 ok[ri[hit]] = False
             else:  # the link's hulls (the holder's primitives) decide what its capsule cannot clear
-                r_, lk, k = _unique_triples(ri[hit], pair_link[pi[hit]], pair_box[pi[hit]])
+                r_, lk, k = unique_triples(ri[hit], pair_link[pi[hit]], pair_box[pi[hit]])
                 fr = t[r_] @ np.where((lk == HOLDER_LINK)[:, None, None], self._o_flange, np.eye(4))
                 pad = np.array([o.padding_m for o in self.obstacles])[k]
                 ok[r_[~self.hulls.clear_of_boxes(fr, lk, k, pad)]] = False

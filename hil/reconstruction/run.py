@@ -14,6 +14,7 @@ import numpy as np
 
 from drivers.config import ConfigError, Scenario, load_scenario
 from drivers.detector import ConeBeamGeometry
+from hil.common.journal import read_journal
 from hil.imaging.geometry_export import (
     MM_PER_M,
     project,
@@ -22,6 +23,8 @@ from hil.imaging.geometry_export import (
     view_vectors,
     view_vectors_from_rtk,
 )
+from hil.imaging.projections import flat_names, read_projection
+from hil.imaging.records import calibrations, image_exposures, lab_from_object
 
 Log = Callable[[str], None]
 
@@ -131,8 +134,6 @@ def _read_usable(run_dir: Path) -> list[str]:
 
 
 def _journal_records(run_dir: Path) -> Optional[list[dict]]:
-    from hil.common.journal import read_journal
-
     path = run_dir / "journal.jsonl"
     if not path.is_file():
         return None
@@ -145,8 +146,6 @@ def _journal_records(run_dir: Path) -> Optional[list[dict]]:
 def _check_against_journal(run_dir: Path, names: Sequence[str], records: list[dict]) -> dict[str, dict]:
     """The exposure record of each usable image; ReconstructionError for an image that is not
     a way-point exposure with a successful calibration (homing, failed, unknown)."""
-    from hil.imaging.records import calibrations, image_exposures
-
     by_name = {r["image"]: r for r in image_exposures(records)}
     cal = calibrations(records)
     usable = run_dir / "geometry" / "usable.txt"
@@ -215,8 +214,6 @@ def _calibrated_views(run_dir: Path, detector: ConeBeamGeometry, n: int) -> list
 def _reported_views(run_dir: Path, scenario: Scenario, detector: ConeBeamGeometry, names: Sequence[str],
                     by_name: dict[str, dict]) -> list[ConeBeamGeometry]:
     """Per-view object-frame geometry from the joint sensors' poses (uncalibrated)."""
-    from hil.imaging.records import lab_from_object
-
     views = []
     for name in names:
         pose = np.asarray(by_name[name].get("reported_pose", np.nan), dtype=float)
@@ -299,8 +296,6 @@ def read_rtk_xml(path: Path):
 # images: counts to line integrals
 
 def read_image(run_dir: Path, name: str, detector: ConeBeamGeometry) -> np.ndarray:
-    from hil.imaging.projections import read_projection
-
     path = run_dir / name
     try:
         image, _ = read_projection(path)
@@ -317,8 +312,6 @@ def read_image(run_dir: Path, name: str, detector: ConeBeamGeometry) -> np.ndarr
 def flat_field(run_dir: "str | Path", scenario: Scenario, detector: ConeBeamGeometry) -> tuple[np.ndarray, int, str]:
     """(flat (rows, cols) counts, number of flats used, description): the mean of the run's
     ``projections/flat_NNN.tif``; without any, ``detector.photons`` everywhere (gain 1)."""
-    from hil.imaging.projections import flat_names
-
     run_dir = Path(run_dir)
     names = flat_names(run_dir)
     if not names:

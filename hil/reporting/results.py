@@ -33,6 +33,8 @@ import numpy as np
 from drivers.config import Scenario
 from hil.common.atomic import atomic_open, atomic_path, atomic_write_text
 from hil.common.journal import read_journal
+from hil.imaging.geometry_export import astra_cone_vec, projection_matrix, write_rtk_geometry
+from hil.imaging.projections import load_geometry
 from hil.imaging.records import calibrated_count, calibrations, image_exposures, lab_from_object, usable_exposures
 from hil.planning.plan_store import Plan
 from hil.reporting.report import PAPER_ROWS, StatsRow, coverage_map, reachability_table, write_csv
@@ -67,8 +69,6 @@ def stats_row(scenario: Scenario, plan: Plan, outcomes: "np.ndarray | None",
 
 def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geometry) -> list[dict]:
     """Write ``geometry/`` (see the module docstring); returns the usable exposure records."""
-    from hil.imaging.geometry_export import astra_cone_vec, projection_matrix, write_rtk_geometry
-
     out = Path(run_dir) / "geometry"
     out.mkdir(parents=True, exist_ok=True)
     cal = calibrations(records)
@@ -117,6 +117,7 @@ def write_geometry(run_dir: Path, scenario: Scenario, records: list[dict], geome
 def calibration_text(scenario: Scenario, records: list[dict], geometry) -> str:
     """Calibration statistics of the run's images: counts, reasons of failures, segmentation
     and fit numbers, times; and, where the simulator recorded the truth, the accuracy."""
+    # local: cv2 only for a run with images (every `hil run` and `hil report` loads this module)
     from hil.imaging.calibration import (HelixCalibrator, failure_kind, pose_error, reprojection_error_px,
                                  sample_volume_points)
 
@@ -184,8 +185,6 @@ def lon_lat(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def write_run_report(run_dir: Path, scenario: Scenario, plan: Plan) -> str:
     """Write report.txt, stats.csv and coverage.png into ``run_dir``; returns the text."""
     run_dir = Path(run_dir)
-    from hil.imaging.projections import load_geometry
-
     records = read_journal(run_dir / "journal.jsonl")
     outcomes = waypoint_outcomes(plan, records)
     geometry = load_geometry(run_dir)

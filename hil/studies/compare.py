@@ -34,6 +34,9 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from drivers.config import Scenario
+from drivers.errors import ConfigurationError
+from drivers.registry import ground_truth
+from hil.reconstruction import ReconstructionError, load_run, load_scenario_of, reconstruct_run
 
 Log = Callable[[str], None]
 
@@ -292,10 +295,6 @@ def compare_runs(runs: dict[str, Path], scenario: Scenario, out_dir: Path, views
     truth of ``scenario``'s phantom; writes the files of the module docstring into
     ``out_dir`` and returns the result dict. The reconstruction settings are ``scenario``'s
     (method cg for both), not the runs' own."""
-    from drivers.errors import ConfigurationError
-    from drivers.registry import ground_truth
-    from hil.reconstruction import ReconstructionError, load_run, load_scenario_of, reconstruct_run
-
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

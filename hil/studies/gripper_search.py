@@ -37,6 +37,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from drivers.config import Scenario
+from hil.common.atomic import atomic_open
+from hil.planning.planner import ik_for_directions, plan_acquisition
 from hil.common.progress import Progress
 from hil.planning.sampling import sample_waypoints
 from hil.common.workers import exit_with_parent
@@ -77,8 +79,6 @@ def search_directions(base: Scenario) -> tuple[np.ndarray, np.ndarray]:
 
 def _score(args) -> dict:
     """Stage 1 for one design: views with a valid configuration on the sphere and the circle."""
-    from hil.planning.planner import ik_for_directions
-
     base, leg1, leg2, bend, sphere, circle = args
     sc = design_scenario(base, leg1, leg2, bend, "spherical")
     found = ik_for_directions(sc, np.vstack([sphere, circle]))
@@ -119,8 +119,6 @@ def grid_search(base: Scenario, legs_m: Sequence[float] = LEGS_M, bends_deg: Seq
 def full_plans(base: Scenario, designs: Sequence[tuple[float, float, float]], progress: bool = True) -> list[dict]:
     """Stage 2: plan the sphere and the circle at the scenario's resolution for the straight
     gripper and each (leg1 m, leg2 m, bend deg) design; rows with the planned counts."""
-    from hil.planning.planner import plan_acquisition
-
     cases: list[tuple[str, Scenario, Scenario]] = []
     straight = dataclasses.replace(base.holder, gripper="straight")
     cases.append(("straight", _case(base, straight, "spherical", "straight"),
@@ -171,8 +169,6 @@ def _plot(rows: list[dict], path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from hil.common.atomic import atomic_open
-
     bends = sorted({r["bend_deg"] for r in rows})
     legs = sorted({r["leg1_mm"] for r in rows} | {r["leg2_mm"] for r in rows})
     cols = min(4, len(bends))
@@ -210,8 +206,6 @@ def gripper_search(base: Scenario, out_dir: Path, legs_m: Sequence[float] = LEGS
                    bends_deg: Sequence[float] = BENDS_DEG, top: int = TOP, progress: bool = True) -> str:
     """Both stages; writes ``gripper-grid.csv``, ``gripper-plans.csv``, ``gripper-search.txt``
     and ``gripper-grid.png`` into ``out_dir``; returns the text."""
-    from hil.common.atomic import atomic_open
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = grid_search(base, legs_m, bends_deg, progress)

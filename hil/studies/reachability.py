@@ -17,7 +17,16 @@ import numpy as np
 
 
 from drivers.config import Scenario
+from drivers.errors import ArmError
+from drivers.registry import make_arm
+from drivers.robot_model import forward_kinematics
+from hil.common.atomic import atomic_open
+from hil.common.journal import read_journal
+from hil.execution.acquisition import Acquisition, write_scenario
+from hil.planning.analytic_ik import ik_flange_pairs, within_limits
+from hil.planning.ik_search import SearchGrid, ViewSearch
 from hil.planning.planner import plan_acquisition
+from hil.planning.scene import PlanningScene, scene_for
 from hil.reporting.report import reachability_table, write_csv
 from hil.reporting.results import calibrated_count, stats_row, waypoint_outcomes, write_run_report
 
@@ -44,9 +53,8 @@ def sweep(base: Scenario, out_dir: Path, progress: bool = True, execute: bool = 
     """Plan (cached plans are reused) and, with ``execute``, run all CASES; write table.txt,
     table.csv and a run directory with journal, report and coverage map per case into
     ``out_dir``; returns the table text."""
-    from drivers.errors import ArmError
-    from hil.execution.acquisition import Acquisition, write_scenario
-    from hil.common.journal import read_journal
+    # local: hil.wiring loads the collision monitor (open3d), which --why, --paddings,
+    # --gripper-search and --plan-only (they import this module too) never use
     from hil.wiring import run_devices
 
     out_dir = Path(out_dir)
@@ -130,11 +138,6 @@ def padding_sweep(base: Scenario, out_dir: Path, paddings_m: "tuple[float, ...]"
     stopped early, or "")."""
     import csv
 
-    from drivers.errors import ArmError
-    from drivers.registry import make_arm
-    from hil.execution.acquisition import Acquisition
-    from hil.common.journal import read_journal
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
@@ -199,8 +202,6 @@ def _padding_plot(rows: list[dict], path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from hil.common.atomic import atomic_open
-
     fig = Figure(figsize=(10, 4), dpi=100)
     FigureCanvasAgg(fig)
     ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
@@ -230,8 +231,6 @@ def blockers(scene, qs) -> list[set[str]]:
     in ``scene`` (a ``PlanningScene`` on the exact geometry, its paddings): labels such as
     "link 7 / beam", "link 5 / link 7", "holder / table", and "joint limits". Slow (every pair
     is checked): for diagnostics."""
-    from drivers.robot_model import forward_kinematics
-
     if scene.hulls is None:
         raise ValueError("blockers needs the exact geometry (planning.link_geometry = 'hulls')")
     qs = np.asarray(qs, dtype=float).reshape(-1, 7)
@@ -275,10 +274,6 @@ def unreachable_report(scenario: Scenario, plan, out_dir: Path, sample: int = 40
     the rows."""
     import csv
     from collections import Counter
-
-    from hil.planning.analytic_ik import ik_flange_pairs, within_limits
-    from hil.planning.ik_search import SearchGrid, ViewSearch
-    from hil.planning.scene import PlanningScene, scene_for
 
     pl = scenario.planning
     scene = scene_for(scenario)

@@ -20,7 +20,7 @@ def _stock_inertials() -> dict[int, Inertial]:
     """Mass (kg), centre of mass (m, link frame) and inertia (ixx iyy izz ixy ixz iyz, kg m^2)
     of link0..link7 from pybullet_data's Panda URDF, the arm the simulated lab uses. Links
     without data get 0.1 kg and 1e-3 kg m^2 (a placeholder, ``drivers.urdf.PLACEHOLDER_INERTIAL``,
-    as in kinematic_urdf)."""
+    as in ``drivers.urdf.PLACEHOLDER_INERTIAL``)."""
     out: dict[int, Inertial] = {}
     try:
         import pybullet_data
@@ -66,7 +66,7 @@ def franka_urdf(scenario: Scenario) -> str:
     link8 carries none (libfranka adds m_ee + m_load of the state there). Fixed child links
     ``holder_cylinder`` and ``sample_centre`` of link8 mark the holder frames. Lengths in m,
     angles in rad. Written by ``drivers.urdf.arm_urdf`` (``libfranka=True``), the writer of
-    ``drivers.robot_model.kinematic_urdf`` too: the same kinematics.
+    the application's kinematic model too: the same kinematics.
     """
     return arm_urdf(scenario.robot.model, scenario.payload, _stock_inertials(), libfranka=True)
 
