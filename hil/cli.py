@@ -100,6 +100,17 @@ def _parser() -> argparse.ArgumentParser:
                     help="with --gripper-search: the leg lengths tried for both legs (default 50,75,100,125,150)")
     rb.add_argument("--bends-deg", default=None, metavar="DEG[,DEG...]",
                     help="with --gripper-search: the bend directions tried (default every 45 deg)")
+    sw = sub.add_parser("sweep", help="a design space of the lab (layouts, grippers, margins, speeds) on Ray: "
+                                      "coverage and scan time per point")
+    scenario_args(sw, gui=False)
+    sw.add_argument("--space", type=Path, required=True, help="the space file (TOML: [sweep] and [keys])")
+    sw.add_argument("--out", type=Path, default=Path("sweep"), help="output directory; rerun with the same to "
+                                                                     "resume (default: sweep)")
+    sw.add_argument("--address", default=None, help="a running Ray cluster (default: RAY_ADDRESS, else a local "
+                                                    "one on this machine's cores)")
+    sw.add_argument("--workers", type=int, default=0, help="Ray worker actors (default: one per CPU)")
+    sw.add_argument("--serial", action="store_true", help="evaluate in this process, without Ray")
+    sw.add_argument("--no-cache", action="store_true", help="replan every point even if a cached plan matches")
     scenario_args(sub.add_parser("demo", help="the timed multi-segment demo motion"))
     em = sub.add_parser("emulator", help="serve the emulated controller box over FCI (for driver.arm = 'franka')")
     scenario_args(em, gui=False)
@@ -377,6 +388,22 @@ def _cmd_reachability(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from hil.studies.sweep import sweep
+    from hil.studies.sweep_space import SpaceError, load_space
+
+    if args.workers < 0:
+        raise UsageError(f"--workers {args.workers}: must be >= 0 (0: one per CPU)")
+    base = _load(args)
+    try:
+        space = load_space(args.space)
+        sweep(base, space, args.out, serial=args.serial, workers=args.workers, address=args.address,
+              use_cache=not args.no_cache)
+    except SpaceError as exc:
+        raise UsageError(str(exc)) from None
+    return 0
+
+
 def _cmd_config(args: argparse.Namespace) -> int:
     if args.action == "keys":
         print(key_table_markdown())
@@ -410,7 +437,7 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "report": _cmd_report, "reconstruct": _cmd_reconstruct,
-            "compare": _cmd_compare, "reachability": _cmd_reachability,
+            "compare": _cmd_compare, "reachability": _cmd_reachability, "sweep": _cmd_sweep,
             "demo": _cmd_demo, "config": _cmd_config,
             "emulator": _cmd_emulator}
 
