@@ -430,7 +430,7 @@ def test_make_cameras_builds_two_sim_cameras_from_the_default_positions():
             cams = make_cameras(scen, arm)
         assert [c.name for c in cams] == ["camera0", "camera1"]
         c0 = scen.cameras
-        for c, pos, at in zip(cams, c0.positions_m, c0.look_at_m):
+        for c, pos, at in zip(cams, c0.positions_m, c0.look_at_m, strict=False):
             assert isinstance(c, SimDepthCamera) and c.lab is arm.lab
             np.testing.assert_allclose(c.pose[:3, 3], pos)
             axis = np.subtract(at, pos) / np.linalg.norm(np.subtract(at, pos))

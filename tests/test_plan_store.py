@@ -220,7 +220,7 @@ def test_round_trip_is_exact(tmp_path):
     for name in ("directions", "pixels", "status", "q", "order", "start_q"):
         a, b = getattr(plan, name), getattr(loaded, name)
         assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), name
-    for pa, pb in zip(plan.pieces, loaded.pieces):
+    for pa, pb in zip(plan.pieces, loaded.pieces, strict=False):
         assert pa.waypoints.tobytes() == pb.waypoints.tobytes()
         assert pa.durations_s == pb.durations_s and pa.method == pb.method
     assert np.isnan(loaded.q[2]).all() and np.isnan(loaded.q[4]).all()

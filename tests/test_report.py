@@ -62,7 +62,7 @@ def _cells(table_text: str, title: str) -> dict[tuple[str, str], str]:
     out = {}
     for ln in lines[2:]:
         cols = [c.strip() for c in ln.strip("|").split("|")]
-        for h, c in zip(header[1:], cols[1:]):
+        for h, c in zip(header[1:], cols[1:], strict=False):
             out[(cols[0], h)] = c
     return out
 

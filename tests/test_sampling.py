@@ -81,7 +81,7 @@ def test_every_pixel_has_the_same_area(n_side):
     if bounds.ndim == 2:
         bounds = bounds[None]
     areas = []
-    for w, b in zip(wps, bounds):
+    for w, b in zip(wps, bounds, strict=False):
         v = b.T
         centre = np.repeat(w.direction[None], len(v), axis=0)
         areas.append(_spherical_triangle_area(centre, v, np.roll(v, -1, axis=0)).sum())

@@ -65,7 +65,7 @@ def test_rrtconnect_goes_around_a_block_on_the_straight_line(blocked):
     np.testing.assert_array_equal(w[0], QA)
     np.testing.assert_array_equal(w[-1], QB)
     assert np.all(w >= blocked.q_min) and np.all(w <= blocked.q_max)
-    for a, b in zip(w[:-1], w[1:]):  # every edge, re-checked 5x finer than the planner's verification
+    for a, b in zip(w[:-1], w[1:], strict=False):  # every edge, re-checked 5x finer than the planner's verification
         assert blocked.segment_valid(a, b, FINE_STEP_RAD)
     assert path_valid(blocked, w, FINE_STEP_RAD)
     # the detour leaves the straight line: some way-point is far from it

@@ -17,7 +17,7 @@ import pytest
 
 from drivers.config import load_scenario
 from hil.studies.sweep import JOURNAL, RESULT_FIELDS, make_points, run_points, sweep, table_rows
-from hil.studies.sweep_space import SpaceError, load_space, parse_space
+from hil.studies.sweep_space import SpaceError, parse_space
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT = ROOT / "configs" / "default.toml"
