@@ -109,6 +109,7 @@ def tiny_comparison(tmp_path_factory):
     return tmp
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_compare_end_to_end_on_two_tiny_runs(tiny_comparison):
     out = tiny_comparison / "out"
     res = json.loads((out / "comparison.json").read_text())
@@ -127,6 +128,7 @@ def test_compare_end_to_end_on_two_tiny_runs(tiny_comparison):
         assert (out / f).stat().st_size > 10_000
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_compare_refuses_runs_of_different_phantoms(tiny_comparison, tmp_path):
     from hil.cli import main
 

@@ -187,6 +187,7 @@ def test_stop_condition_and_stop_from_another_thread_brake_to_rest(arm):
                                                                 LIM, 0.5))).completed
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_short_acquisition_through_pylibfranka_matches_the_in_process_run(tmp_path):
     """configs/emulator.toml (48 way-points, one injected reflex) through pylibfranka against
     the emulator in real time, then the same plan in-process: the same way-points imaged and

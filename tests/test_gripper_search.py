@@ -67,6 +67,7 @@ def hil(*args: str) -> subprocess.CompletedProcess:
                           timeout=900)
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_cli_gripper_search_writes_the_tables_and_the_plot(tmp_path):
     out = tmp_path / "gs"
     res = hil("reachability", "--gripper-search", "--legs-mm", "60,140", "--bends-deg", "0", "--out", str(out),

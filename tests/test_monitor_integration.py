@@ -107,6 +107,7 @@ def test_a_frozen_camera_stops_the_arm():
         drv.close()
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_small_spherical_run_with_an_empty_hutch_has_no_stops(tmp_path):
     from hil.execution.acquisition import Acquisition
     from hil.common.journal import read_journal

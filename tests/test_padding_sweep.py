@@ -8,9 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_padding_sweep_writes_table_csv_and_plot(tmp_path):
     cmd = [sys.executable, "-m", "hil.cli", "reachability", "--paddings", "0,20", "--out", str(tmp_path / "out"),
            "--set", "trajectory.n_side=1", "--set", "trajectory.circular_count=6",
