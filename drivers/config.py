@@ -26,7 +26,7 @@ from typing import Any, Optional
 from drivers.config_schema import (
     ARM_DRIVERS, BoxConfig, CalibrationConfig, CamerasConfig, ConfigError, DemoConfig, DetectorConfig,
     DriverConfig, EmulatorConfig, FaultConfig, HolderConfig, LabConfig, MonitorConfig, Payload, PlanningConfig,
-    ReconstructionConfig, RobotConfig, RunConfig, SampleConfig, Scenario, SimConfig, TrajectoryConfig,
+    ReconstructionConfig, RobotConfig, RunConfig, SampleConfig, Scenario, SelectionConfig, SimConfig, TrajectoryConfig,
     _arm_driver_problem, _reflex_problem)
 from drivers.robot_model import ARM_REACH_M, holder_frames, limits_for
 
@@ -34,7 +34,7 @@ __all__ = [
     "ARM_DRIVERS", "BoxConfig", "CalibrationConfig", "CamerasConfig", "ConfigError", "DemoConfig",
     "DetectorConfig", "DriverConfig", "EmulatorConfig", "FaultConfig", "HolderConfig", "LabConfig",
     "MonitorConfig", "Payload", "PlanningConfig", "ReconstructionConfig", "RobotConfig", "RunConfig", "SampleConfig",
-    "Scenario", "SimConfig", "TrajectoryConfig", "check_geometry", "iter_keys", "key_table_markdown",
+    "Scenario", "SelectionConfig", "SimConfig", "TrajectoryConfig", "check_geometry", "iter_keys", "key_table_markdown",
     "load_scenario", "parse_override", "scenario_from_dict"]
 
 # ---------------------------------------------------------------------------------------
@@ -567,6 +567,30 @@ def check_geometry(s: Scenario, bad: "frozenset[str] | set[str]" = frozenset()) 
             p.append(f"{key}.reflex = {fc.reflex!r}: {why}")
         if ok(f"{key}.kind", f"{key}.cycles") and fc.kind == "lost_commands" and fc.cycles < 1:
             p.append(f"{key}.cycles = {fc.cycles}: lost_commands needs at least 1 cycle")
+    p += _selection_problems(s, ok)
+    return p
+
+
+def _selection_problems(s: Scenario, ok: typing.Callable[..., bool]) -> list[str]:
+    """A selected trajectory's size and the [selection] region and faces."""
+    p: list[str] = []
+    t, sel = s.trajectory, s.selection
+    if t.kind == "selected" and ok("trajectory.select_count", "trajectory.select_target"):
+        if (t.select_count > 0) == (t.select_target > 0):
+            p.append(f"trajectory.select_count = {t.select_count}, trajectory.select_target = {t.select_target}: "
+                     f"a selected trajectory needs exactly one of them, a view count > 0 or a completeness "
+                     f"target in (0, 1]")
+        elif sel.method == "even" and t.select_count == 0 and ok("selection.method"):
+            p.append(f"trajectory.select_target = {t.select_target}: selection.method = 'even' picks a view "
+                     f"count, give trajectory.select_count instead")
+    if ok("selection.region_lo_m", "selection.region_hi_m") and any(
+            a >= b for a, b in zip(sel.region_lo_m, sel.region_hi_m, strict=False)):
+        p.append(f"selection.region_lo_m = {list(sel.region_lo_m)}: must be below selection.region_hi_m = "
+                 f"{list(sel.region_hi_m)} on every axis")
+    if ok("selection.face_normals"):
+        for i, n in enumerate(sel.face_normals):
+            if math.hypot(*n) < 1e-6:
+                p.append(f"selection.face_normals[{i}] = {list(n)}: a normal must not be zero")
     return p
 
 

@@ -252,11 +252,17 @@ class DemoConfig:
 
 @dataclass(frozen=True)
 class TrajectoryConfig:
-    kind: str = _f("spherical", "", "way-point set: spherical (HEALPix) or circular", choices=("spherical", "circular"))
+    kind: str = _f("spherical", "", "way-point set: spherical (HEALPix), circular, or selected (views chosen from "
+                   "the reachable HEALPix way-points by [selection], docs/view-selection.md)",
+                   choices=("spherical", "circular", "selected"))
     n_side: int = _f(10, "", "HEALPix resolution; N_pix = 12 n_side^2 way-points (spherical)", 1, 64)
     count: int = _f(0, "", "spherical: use this many way-points, an even subset of the finest grid with at "
                     "least as many pixels (0: all 12 n_side^2)", 0, 50000)
     circular_count: int = _f(900, "", "way-points on the circle (circular)", 2, 100000)
+    select_count: int = _f(0, "", "selected: the number of views K to choose (0: as many as select_target "
+                           "needs)", 0, 50000)
+    select_target: float = _f(0.0, "", "selected: choose views until the completeness reaches this fraction of "
+                              "what every reachable candidate gives together (0: use select_count)", 0.0, 1.0)
     order: str = _f("optimised", "", "visiting order: healpix (ring order, as the paper) or optimised "
                     "(shorter total motion time)", choices=("healpix", "optimised"))
 
@@ -309,6 +315,39 @@ class PlanningConfig:
                            "budget ends it first)", 0.01, 600.0)
     workers: int = _f(2, "", "planning processes", 1, 64)
     cache_dir: str = _f(".hil_cache", "", "directory of cached plans (relative to the working directory)")
+
+
+_PVC_TILT_RAD = math.radians(15.0)  # the default phantom's absorber plate (sim/phantom.py)
+
+
+@dataclass(frozen=True)
+class SelectionConfig:
+    """How ``trajectory.kind = "selected"`` scores and chooses views (docs/view-selection.md).
+    Positions in the sample frame (``sample_centre`` of drivers.robot_model.holder_frames), m."""
+
+    method: str = _f("completeness", "", "completeness (greedy on the Tuy/Radon completeness score) or even (an "
+                     "even subset of the reachable candidates, the baseline)", choices=("completeness", "even"))
+    region_lo_m: tuple[float, ...] = _f((-0.0175, -0.0175, -0.019), "m", "low corner of the region whose "
+                                        "completeness is scored (default: the sample, its absorber plate, screw "
+                                        "heads and the top of the mounting plate)", -0.5, 0.5, length=3)
+    region_hi_m: tuple[float, ...] = _f((0.0175, 0.0235, 0.0165), "m", "high corner of the scored region",
+                                        -0.5, 0.5, length=3)
+    region_points: int = _f(7, "", "points per axis of the region's grid (the voxels scored)", 1, 64)
+    plane_n_side: int = _f(8, "", "planes through each point: the 6 n^2 HEALPix normals of a hemisphere, turned "
+                           "by a fixed rotation per point", 1, 64)
+    resolution_m: float = _f(0.0004, "m", "the resolution the views must support: a plane counts as measured "
+                             "when a source lies within atan(resolution / (2 x region diagonal)) of it, seen "
+                             "from the point", 1e-6, 0.1, lo_open=True)
+    redundancy: int = _f(1, "", "sources a plane needs to count fully (a plane with c < r scores c / r)", 1, 100)
+    face_normals: tuple[tuple[float, ...], ...] = _f(
+        ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0),
+         (0.0, math.cos(_PVC_TILT_RAD), math.sin(_PVC_TILT_RAD))), "",
+        "task weight: normals of the sample's faces of interest (default: the brick's and mounting plate's "
+        "faces, the absorber plate)", -1.0, 1.0, length=3)
+    face_weight: float = _f(0.0, "", "task weight: planes within face_angle_deg of a face normal count 1 + this "
+                            "(0: every plane alike)", 0.0, 1000.0)
+    face_angle_deg: float = _f(5.0, "deg", "task weight: how close a plane's normal must be to a face normal",
+                               0.0, 90.0)
 
 
 @dataclass(frozen=True)
@@ -504,6 +543,7 @@ class Scenario:
     demo: DemoConfig = field(default_factory=DemoConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
     run: RunConfig = field(default_factory=RunConfig)
     cameras: CamerasConfig = field(default_factory=CamerasConfig)
     monitor: MonitorConfig = field(default_factory=MonitorConfig)

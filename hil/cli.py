@@ -13,6 +13,9 @@
     hil reachability [--config FILE] [--set ...] [--out DIR]
         the paper's reachability table: straight/curved x circular/spherical, plus the
         two theoretical variants (planning only)
+    hil study views [--config FILE] [--set ...] [--k 50,100,200,400] [--match-pct PCT] [--out DIR]
+        circular, even and selected views at each count, and the full reachable sphere: run,
+        reconstructed by CG and measured against the phantom's ground truth
     hil demo [--config FILE] [--set ...]                   the timed multi-segment demo motion
     hil emulator [--config FILE] [--set ...] [--host ADDR] the FCI emulator (for driver.arm = franka)
     hil config check|show|keys [--config FILE] [--set ...] validate, print, list keys
@@ -111,6 +114,15 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--workers", type=int, default=0, help="Ray worker actors (default: one per CPU)")
     sw.add_argument("--serial", action="store_true", help="evaluate in this process, without Ray")
     sw.add_argument("--no-cache", action="store_true", help="replan every point even if a cached plan matches")
+    st = sub.add_parser("study", help="studies against the phantom's ground truth: views (circular, even and "
+                                      "selected views at several counts, and the full reachable sphere)")
+    st.add_argument("study", choices=("views",), help="views: which views matter (docs/view-selection.md)")
+    scenario_args(st, gui=False)
+    st.add_argument("--k", default="50,100,200,400", metavar="K[,K...]", help="view counts (default 50,100,200,400)")
+    st.add_argument("--match-pct", type=float, default=1.0, metavar="PCT",
+                    help="a selected set matches the full sphere when its sample RMSE is within this %% of it")
+    st.add_argument("--out", type=Path, default=Path("views-study"),
+                    help="output directory; rerun with the same to resume (default: views-study)")
     scenario_args(sub.add_parser("demo", help="the timed multi-segment demo motion"))
     em = sub.add_parser("emulator", help="serve the emulated controller box over FCI (for driver.arm = 'franka')")
     scenario_args(em, gui=False)
@@ -175,6 +187,19 @@ def _latest_run(scenario: Scenario) -> Path:
     return runs[-1]
 
 
+def _run_or_usage(scenario: Scenario, run_dir: Path, resume: bool = False):
+    """``hil.wiring.execute_run``, its usage errors (exit 2) as UsageError."""
+    from hil.execution.acquisition import RunError
+    from hil.wiring import execute_run
+
+    try:
+        return execute_run(scenario, run_dir, resume)
+    except RunError as exc:
+        if exc.exit_code == 2:
+            raise UsageError(str(exc)) from None
+        raise
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from hil.execution.acquisition import new_run_dir, write_scenario
 
@@ -190,73 +215,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         scenario = _load(args)
         run_dir = new_run_dir(scenario)
         write_scenario(scenario, run_dir / "scenario.toml")
-    summary = _execute_run(scenario, run_dir, bool(args.resume))
+    summary = _run_or_usage(scenario, run_dir, bool(args.resume))
     return 0 if summary is not None and summary.complete else 1
-
-
-def _execute_run(scenario: Scenario, run_dir: Path, resume: bool = False):
-    """Plan (or load the cached plan), execute the acquisition into ``run_dir`` and write its
-    report; the RunSummary, or None if the run stopped (the report is written either way)."""
-    from hil.execution.acquisition import Acquisition, RunError
-    from hil.planning.plan_store import PlanFileError, load_plan_file, save_plan_file
-    from hil.planning.planner import plan_acquisition
-    from hil.reporting.results import write_run_report
-    from hil.wiring import run_devices
-
-    print(f"scenario {scenario.name!r}: {scenario.trajectory.kind} trajectory, {scenario.holder.gripper} gripper, "
-          f"driver {scenario.driver.arm}, run directory {run_dir}")
-    res = plan_acquisition(scenario)  # the cached plan (verified) or a new one: what is executed
-    plan = res.plan
-    run_plan = run_dir / "plan.json"
-    if resume and run_plan.exists():
-        try:
-            old = load_plan_file(run_plan)
-        except PlanFileError as exc:  # e.g. cut off by a full disk: never executed, replaced below
-            print(f"--resume: {run_plan} is damaged and not used ({exc.reason}); "
-                  + ("restored it from the plan cache" if res.cached
-                     else "no usable cached plan: replanned and rewrote it"))
-            old = None
-        if old is not None and (old.env_id, old.request_id) != (plan.env_id, plan.request_id):
-            raise UsageError(f"--resume {run_dir}: the overrides change the plan (environment or request id "
-                             f"differs from the run's plan.json); resume with the run's own settings")
-    # the run's copy of the executed plan, written atomically: a full disk leaves the old copy
-    # (or none), never a truncated file
-    save_plan_file(plan, run_plan)
-    planned = sum(s == "planned" for s in plan.status)
-    print(f"{'cached' if res.cached else 'new'} plan: {planned}/{len(plan.status)} way-points planned, "
-          f"motion {sum(sum(x.durations_s) for x in plan.pieces):.1f} s")
-    if planned == 0:  # nothing to execute: say why instead of an empty run that exits 0
-        statuses = [str(s) for s in plan.status]
-        why = ", ".join(f"{statuses.count(s)} {s}" for s in sorted(set(statuses))) or "the trajectory has no way-points"
-        print(f"run stopped: 0 of {len(plan.status)} way-points planned ({why}): the home pose "
-              f"(robot.home_deg = {list(scenario.robot.home_deg)}) or the lab makes every way-point unreachable "
-              f"(unreachable_ik: no collision-free arm configuration views the sample; unreachable_path: no "
-              f"collision-free path, e.g. from a home pose in collision); nothing executed", file=sys.stderr)
-        return None
-    box_log: list[str] = []
-    try:
-        with run_devices(scenario, run_dir) as dev:
-            try:
-                summary = Acquisition(scenario, plan, dev.arm, run_dir, guard=dev.guard, detector=dev.detector,
-                                      pool=dev.pool).run(resume=resume)
-            finally:
-                box_log = dev.arm.event_log()
-    except RunError as exc:  # the devices are closed (the calibration pool drained): report what was done
-        if exc.exit_code == 2:
-            raise UsageError(str(exc)) from None
-        print(f"run stopped: {exc}", file=sys.stderr)
-        write_run_report(run_dir, scenario, plan)
-        return None
-    finally:
-        if box_log:
-            with open(run_dir / "box.log", "a") as f:
-                f.write("\n".join(box_log) + "\n")
-    text = write_run_report(run_dir, scenario, plan)
-    print("\n" + text)
-    print(f"executed {summary.executed}/{summary.planned} planned way-points, {summary.failed} failed, "
-          f"{summary.reflexes} reflex(es); wrote {run_dir}/ (journal.jsonl, plan.json, report.txt, stats.csv, "
-          f"coverage.png, box.log)")
-    return summary
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
@@ -321,7 +281,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             run_dir = new_run_dir(sc)
             write_scenario(sc, run_dir / "scenario.toml")
             print(f"\n=== {kind} acquisition ===")
-            summary = _execute_run(sc, run_dir)
+            summary = _run_or_usage(sc, run_dir)
             if summary is None or not summary.complete:
                 print(f"the {kind} run did not complete: no comparison", file=sys.stderr)
                 return 1
@@ -404,6 +364,26 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_study(args: argparse.Namespace) -> int:
+    from hil.studies.view_study import StudyError, study_views
+
+    _load(args)  # bad input: exit code 2 before anything runs
+    try:
+        ks = [int(w) for w in args.k.split(",") if w.strip()]
+    except ValueError:
+        raise UsageError(f"--k {args.k!r}: expected view counts separated by commas, e.g. 50,100,200") from None
+    if not ks or min(ks) < 2:
+        raise UsageError(f"--k {args.k!r}: each view count must be >= 2")
+    if args.match_pct < 0:
+        raise UsageError(f"--match-pct {args.match_pct}: must be >= 0")
+    try:
+        study_views(args.config, args.overrides, args.out, ks, args.match_pct)
+    except StudyError as exc:
+        print(f"study stopped: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _cmd_config(args: argparse.Namespace) -> int:
     if args.action == "keys":
         print(key_table_markdown())
@@ -438,7 +418,7 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
 
 COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "report": _cmd_report, "reconstruct": _cmd_reconstruct,
             "compare": _cmd_compare, "reachability": _cmd_reachability, "sweep": _cmd_sweep,
-            "demo": _cmd_demo, "config": _cmd_config,
+            "study": _cmd_study, "demo": _cmd_demo, "config": _cmd_config,
             "emulator": _cmd_emulator}
 
 

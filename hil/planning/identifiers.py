@@ -25,7 +25,8 @@ characters) of the canonical JSON (``canonical_json``) of a payload built from t
      "trajectory":   {"kind", "n_side", "count", "circular_count", "order"},  # all of trajectory.*
      "speed_factor": scenario.speed_factor,  # the timing of every piece depends on it
      "start_deg":    scenario.robot.home_deg,  # the plan starts at the home configuration
-     "planning":     asdict(scenario.planning) without "workers" and "cache_dir"}
+     "planning":     asdict(scenario.planning) without "workers" and "cache_dir",
+     "selection":    {select_count, select_target, **asdict(scenario.selection)}}  # kind "selected" only
 
 All three trajectory parameters are hashed whatever the kind (a circular request also carries
 n_side and count): conservative, a change never reuses a plan it should not. The start (home)
@@ -190,7 +191,7 @@ def request_payload(scenario: "Scenario") -> dict:
     planning = dataclasses.asdict(scenario.planning)
     for key in _PLANNING_NOT_HASHED:
         planning.pop(key, None)
-    return {
+    out: dict = {
         "schema": REQUEST_SCHEMA,
         "trajectory": {"kind": t.kind, "n_side": t.n_side, "count": t.count,
                        "circular_count": t.circular_count, "order": t.order},
@@ -198,6 +199,10 @@ def request_payload(scenario: "Scenario") -> dict:
         "start_deg": scenario.robot.home_deg,
         "planning": planning,
     }
+    if t.kind == "selected":  # only then: the ids of every other plan stay what they were
+        out["selection"] = {"select_count": t.select_count, "select_target": t.select_target,
+                            **dataclasses.asdict(scenario.selection)}
+    return out
 
 
 def request_id(scenario: "Scenario") -> str:

@@ -24,6 +24,7 @@ its own line. Top level, in this order::
         "kind":       "spherical",    # trajectory kind (trajectory.kind)
         "summary": {                  # redundant counts for a reader; checked on load
           "waypoints": N, "planned": M, "unreachable_ik": ..., "unreachable_path": ...,
+          "not_selected": ...,        # (only when some way-point is: trajectory.kind = "selected")
           "pieces": M, "motion_time_s": sum of every piece's durations
         }
       },
@@ -31,7 +32,7 @@ its own line. Top level, in this order::
         "start_q":    [7 floats],           # rad, J1..J7: where the plan starts (home)
         "directions": [[x, y, z], ...],     # N unit view directions of the way-points (lab frame)
         "pixels":     [int, ...],           # N way-point ids (HEALPix pixel index, or circle index)
-        "status":     ["planned" | "unreachable_ik" | "unreachable_path", ...],   # N
+        "status":     ["planned" | "unreachable_ik" | "unreachable_path" | "not_selected", ...],   # N
         "q":          [[7 floats] | null, ...],   # N chosen configurations, rad; null = not planned
         "order":      [int, ...],           # M indices of the planned way-points, visiting order
         "valid_counts": [int, ...],         # N valid IK configurations found per way-point (-1: unknown)
@@ -93,7 +94,10 @@ log = logging.getLogger("hil.planning.plan_store")
 FORMAT = "hil-plan"
 FORMAT_VERSION = 2  # 2: valid_counts and clearance_m per way-point
 #: Way-point statuses of a plan.
-STATUSES = ("planned", "unreachable_ik", "unreachable_path")
+STATUSES = ("planned", "unreachable_ik", "unreachable_path", "not_selected")
+#: Statuses counted in ``meta.summary`` only when some way-point has them (so the files of the
+#: plans made before them keep their summary).
+_OPTIONAL_STATUSES = ("not_selected",)
 #: Largest joint difference, rad, between the ends of consecutive pieces (and between a piece
 #: end and its way-point's q): both are copies of the same configuration, so only roundoff of
 #: a planner that recomputes them is allowed; 1e-9 rad is ~1e-9 m at the flange.
@@ -235,6 +239,7 @@ class Plan:
     def summary(self) -> dict:
         """Counts per status, pieces and total motion time (the file's ``meta.summary``)."""
         counts = {s: int(np.count_nonzero(self.status == s)) for s in STATUSES}
+        counts = {s: c for s, c in counts.items() if c or s not in _OPTIONAL_STATUSES}
         return {"waypoints": int(self.status.shape[0]), **counts, "pieces": len(self.pieces),
                 "motion_time_s": self.motion_time_s}
 

@@ -4,6 +4,8 @@
 2. For every way-point, diverse IK candidates that are valid in the planning scene
    (``hil.planning.ik`` + ``hil.planning.scene``); none means ``unreachable_ik``. Worker processes take
    contiguous runs of way-points, each seeded by its predecessor's solutions.
+   A ``selected`` trajectory then keeps the views that matter among the reachable ones
+   (``hil.planning.selection``); the others are ``not_selected``.
 3. The visiting order: the HEALPix (ring) order, or an optimised tour (``hil.planning.ordering``).
 4. One candidate per way-point by dynamic programming on the estimated motion time.
 5. A collision-free path from each way-point to the next (``hil.planning.segments``: the straight
@@ -33,6 +35,7 @@ from drivers.config import Scenario
 from drivers.robot_model import home_rad, limits_for
 from hil.planning.identifiers import environment_id, request_id
 from hil.planning.ik import kinematics_for
+from hil.planning.completeness import coverage_for
 from hil.planning.ik_search import SearchGrid, ViewSearch, diverse
 from hil.planning.ordering import choose_candidates, optimised_order
 from hil.planning.plan_store import Piece, Plan, load_plan, save_plan
@@ -40,6 +43,7 @@ from hil.common.progress import Progress
 from hil.planning.sampling import sample_waypoints
 from hil.planning.scene import scene_for
 from hil.planning.segments import plan_segment
+from hil.planning.selection import even, greedy
 from hil.planning.timing import time_path_segments
 from hil.common.workers import exit_with_parent
 
@@ -134,6 +138,24 @@ def _chunks(items: Sequence, n: int) -> list[list]:
     return [list(items[i:i + k]) for i in range(0, len(items), k)]
 
 
+def choose_views(scenario: Scenario, directions: np.ndarray, reachable: Sequence[int]) -> tuple[list[int], str]:
+    """The views of a ``selected`` trajectory among the ``reachable`` candidates (indices into
+    ``directions``, (N, 3) sample frame): ``trajectory.select_count`` of them, or as many as
+    ``trajectory.select_target`` needs, by ``selection.method``; and a line saying what was chosen."""
+    traj, sel = scenario.trajectory, scenario.selection
+    k = traj.select_count or None
+    if sel.method == "even":
+        chosen = list(even(directions, int(k or len(reachable)), allowed=reachable))
+        cov = coverage_for(sel, scenario.lab, directions[chosen]) if chosen else None
+        score = cov.best() if cov is not None else 0.0
+        return chosen, f"{len(chosen)} of {len(reachable)} reachable views, an even subset (completeness {score:.4f})"
+    cov = coverage_for(sel, scenario.lab, directions)
+    picked = greedy(cov, k=k, target=None if k else traj.select_target, allowed=reachable)
+    best = cov.score(list(reachable))
+    return list(picked.chosen), (f"{len(picked.chosen)} of {len(reachable)} reachable views, greedy on the "
+                                 f"completeness: {picked.score:.4f} (all reachable: {best:.4f})")
+
+
 # ---------------------------------------------------------------------------------------
 
 def plan_acquisition(scenario: Scenario, use_cache: bool = True, progress: bool = True,
@@ -187,6 +209,16 @@ def _plan(scenario: Scenario, scene, ids: tuple[str, str], wps, workers: int, po
             f"deg, none on roll {pc.ik_roll_step_deg:g} x q7 {pc.ik_q7_step_deg:g} deg"
             if pc.ik_search == "complete" else f"seeded, {pc.ik_rolls} rolls")
     log(f"IK ({what}): {len(reachable)}/{n} way-points have valid configurations ({timings['ik_s']:.1f} s)")
+
+    # 2b. the views that matter (trajectory.kind = "selected")
+    if scenario.trajectory.kind == "selected":
+        t = time.perf_counter()
+        chosen, note = choose_views(scenario, np.array(dirs), reachable)
+        for i in set(reachable) - set(chosen):
+            status[i] = "not_selected"
+        reachable = sorted(chosen)
+        timings["selection_s"] = time.perf_counter() - t
+        log(f"selection: {note} ({timings['selection_s']:.1f} s)")
 
     # 3.-4. order and candidates
     t = time.perf_counter()

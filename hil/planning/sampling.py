@@ -97,23 +97,25 @@ def sample_waypoints(traj: TrajectoryConfig) -> tuple[Waypoint, ...]:
     areas of different densities on the grid.)
 
     circular: ``circular_count`` directions ``(cos t, sin t, 0)``, ``t = 2 pi k / N``.
+
+    selected: the spherical set, as the candidates the planner selects from.
     """
     if traj.kind == "circular":
         n = traj.circular_count
         t = 2.0 * np.pi * np.arange(n) / n
         dirs = np.stack([np.cos(t), np.sin(t), np.zeros(n)], axis=1)
         pixels = np.arange(n)
-    elif traj.kind == "spherical":
+    elif traj.kind in ("spherical", "selected"):  # selected: the candidates are the spherical set
         n_side = effective_n_side(traj)
         n_pix = healpy.nside2npix(n_side)
         all_dirs = np.stack(healpy.pix2vec(n_side, np.arange(n_pix), nest=False), axis=1)
         if traj.count > 0 and traj.count < n_pix:
-            pixels = _even_subset(all_dirs, traj.count)
+            pixels = fibonacci_subset(all_dirs, traj.count)
         else:
             pixels = np.arange(n_pix)
         dirs = all_dirs[pixels]
     else:
-        raise ValueError(f"trajectory.kind = {traj.kind!r}: allowed 'spherical', 'circular'")
+        raise ValueError(f"trajectory.kind = {traj.kind!r}: allowed 'spherical', 'circular', 'selected'")
     out = []
     for i, (p, d) in enumerate(zip(pixels, dirs, strict=True)):
         d = np.array(d, dtype=float)
@@ -132,8 +134,9 @@ def fibonacci_directions(count: int) -> np.ndarray:
     return np.stack([r * np.cos(lon), r * np.sin(lon), z], axis=1)
 
 
-def _even_subset(pixel_dirs: np.ndarray, count: int) -> np.ndarray:
-    """Ring-order pixel numbers of ``count`` pixels matched one-to-one to a Fibonacci lattice."""
+def fibonacci_subset(pixel_dirs: np.ndarray, count: int) -> np.ndarray:
+    """Indices (sorted) of ``count`` of the unit vectors ``pixel_dirs`` (N, 3) matched one-to-one to a
+    Fibonacci lattice of ``count`` points (min-weight matching on squared distances)."""
     targets = fibonacci_directions(count)
     tree = cKDTree(pixel_dirs)
     k = 12

@@ -198,12 +198,13 @@ def write_csv(path: "str | Path", rows: Iterable[StatsRow]) -> Path:
 # coverage map
 
 #: Statuses coverage_map understands, in legend order.
-MAP_STATUSES = ("executed", "failed", "planned", "unreachable")
+MAP_STATUSES = ("executed", "failed", "planned", "not_selected", "unreachable")
 
 _STYLE = {  # status: (label, marker, colour, size factor, line width)
     "executed": ("reached", "x", "black", 1.0, 1.0),
     "failed": ("planned, failed in execution", "o", "#e00000", 0.8, 0.0),
     "planned": ("planned, not executed", "+", "#404040", 1.0, 1.0),
+    "not_selected": ("reachable, not selected", "o", "#6fa8dc", 0.35, 0.0),
     "unreachable": ("unreachable", ".", "#c4c4c4", 0.3, 0.0),
 }
 
@@ -226,7 +227,8 @@ def coverage_map(path: "str | Path", lon_rad: np.ndarray, lat_rad: np.ndarray, s
         lat_rad: (N,) latitudes, rad, in [-pi/2, pi/2].
         status: (N,) one of MAP_STATUSES per way-point: "executed" (black cross), "failed"
             (red dot: planned but failed in execution), "planned" (dark-grey plus: planned,
-            not executed), "unreachable" (faint grey dot).
+            not executed), "not_selected" (small blue dot: reachable, not chosen by view
+            selection), "unreachable" (faint grey dot).
         title: the map's title.
         dpi: resolution; the figure is 10 x 5.6 in.
 

@@ -48,8 +48,10 @@ def _num(x) -> float:
 
 def waypoint_outcomes(plan: Plan, records: list[dict]) -> np.ndarray:
     """Per way-point: "executed" (imaged), "failed" (planned, lost to a reflex),
-    "pending" (planned, not yet visited) or "unreachable" (no plan)."""
-    out = np.array(["unreachable" if s != "planned" else "pending" for s in plan.status], dtype=object)
+    "pending" (planned, not yet visited), "not_selected" (reachable, not chosen by view
+    selection) or "unreachable" (no plan)."""
+    out = np.array([{"planned": "pending", "not_selected": "not_selected"}.get(s, "unreachable") for s in plan.status],
+                   dtype=object)
     for r in records:
         if r["type"] == "exposure" and r.get("use") and not r.get("homing"):
             out[int(r["waypoint"])] = "executed"
