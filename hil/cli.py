@@ -5,6 +5,7 @@
         the arm driver, write the run directory (journal, plan, statistics, coverage map)
     hil plan [--config FILE] [--set ...] [--no-cache]      plan only, print the summary
     hil report RUN_DIR                                    tables and map of a run
+    hil view RUN_DIR [--host 127.0.0.1] [--port N] [--follow]   the run in 3D in the browser
     hil reconstruct RUN_DIR [--method fdk|cg|auto] [--size N] [--spacing MM] [--iterations N]
                     [--regularisation X] [--binning N] [--threads N] [--geometry calibrated|reported]
                     [--out DIR] [--set key=value ...]
@@ -55,6 +56,16 @@ def _parser() -> argparse.ArgumentParser:
     scenario_args(rp)
     rp.add_argument("--resume", nargs="?", const="latest", default=None, metavar="RUN_DIR",
                     help="continue a killed run (default: the newest run of this scenario)")
+    rp.add_argument("--view", action="store_true", help="show the run live in the browser (hil view --follow "
+                                                        "in a process of its own, on loopback)")
+    rp.add_argument("--view-port", type=int, default=8080, metavar="N", help="the live view's port (default 8080)")
+    vw = sub.add_parser("view", help="a run in 3D in the browser (viser): replay a finished run, or follow a "
+                                     "running one")
+    vw.add_argument("run_dir", type=Path)
+    vw.add_argument("--host", default="127.0.0.1", help="address to serve on (default loopback; from another "
+                                                        "machine use an SSH tunnel, docs/viewer.md)")
+    vw.add_argument("--port", type=int, default=8080, help="port (default 8080; 0: any free one)")
+    vw.add_argument("--follow", action="store_true", help="reread the journal as the run writes it")
     pp = sub.add_parser("plan", help="plan the acquisition (uses the cache)")
     scenario_args(pp, gui=False)
     pp.add_argument("--no-cache", action="store_true", help="replan even if a cached plan matches")
@@ -215,8 +226,64 @@ def _cmd_run(args: argparse.Namespace) -> int:
         scenario = _load(args)
         run_dir = new_run_dir(scenario)
         write_scenario(scenario, run_dir / "scenario.toml")
-    summary = _run_or_usage(scenario, run_dir, bool(args.resume))
+    viewer = _start_live_view(run_dir, args.view_port) if args.view else None
+    try:
+        summary = _run_or_usage(scenario, run_dir, bool(args.resume))
+    finally:
+        if viewer is not None:
+            viewer.terminate()
+            viewer.wait(timeout=10)
+            print(f"live view closed; replay it with: hil view {run_dir}")
     return 0 if summary is not None and summary.complete else 1
+
+
+def _start_live_view(run_dir: Path, port: int):
+    """``hil view RUN_DIR --follow`` in a process of its own: it reads the run directory and
+    nothing else, so the run (and the box) never wait for it."""
+    import subprocess
+
+    if not 0 <= port <= 65535:
+        raise UsageError(f"--view-port {port}: allowed 0..65535")
+    return subprocess.Popen([sys.executable, "-m", "hil.cli", "view", str(run_dir), "--follow", "--port", str(port)])
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    import signal
+    import time
+
+    from hil.reporting.viewer import RunViewer, ViewError
+
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port {args.port}: allowed 0..65535")
+    deadline = time.monotonic() + 600
+    while args.follow and not (args.run_dir / "plan.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.5)  # a live view started with the run: the plan lands after planning
+    if args.follow:
+        import os
+
+        os.nice(10)  # beside a running acquisition: the run gets the CPU first
+    try:
+        viewer = RunViewer(args.run_dir, host=args.host, port=args.port, follow=args.follow)
+        viewer.start()
+    except ViewError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"--host {args.host} --port {args.port}: cannot serve there ({exc})") from None
+    print("Ctrl-C ends the view", flush=True)
+
+    def _end(*_: object) -> None:  # SIGTERM (hil run --view at the end of the run) ends it like Ctrl-C
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _end)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+        print(f"view ended: {len(viewer.frames)} frames, {time.process_time():.1f} s of CPU", flush=True)
+    return 0
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
@@ -418,7 +485,7 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
 
 COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "report": _cmd_report, "reconstruct": _cmd_reconstruct,
             "compare": _cmd_compare, "reachability": _cmd_reachability, "sweep": _cmd_sweep,
-            "study": _cmd_study, "demo": _cmd_demo, "config": _cmd_config,
+            "study": _cmd_study, "view": _cmd_view, "demo": _cmd_demo, "config": _cmd_config,
             "emulator": _cmd_emulator}
 
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create .venv and install the project with everything it needs, system libraries included.
 # Idempotent: a second run only checks (it reinstalls when pyproject.toml changed).
+# --test: also what the tests need beyond the project (Debian's chromium for the viewer's browser test).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -9,6 +10,7 @@ python3 -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)' 2>/de
 python3 -c 'import ensurepip, venv' 2>/dev/null || need_apt+=(python3-venv)
 # open3d (depth-camera monitor) loads libusb-1.0 at import
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then need_apt+=(libusb-1.0-0); fi
+if [ "${1:-}" = "--test" ] && ! command -v chromium >/dev/null 2>&1; then need_apt+=(chromium); fi
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" = "0" ]; then
     echo "[setup] installing system packages: ${need_apt[*]}"

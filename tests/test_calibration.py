@@ -224,6 +224,7 @@ def _views(records):
     return exp, cal
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_run_calibrates_at_least_100_views_to_a_tenth_of_a_pixel(run):
     sc, run_dir, records = run
     exp, cal = _views(records)
@@ -264,6 +265,7 @@ def test_run_calibrates_at_least_100_views_to_a_tenth_of_a_pixel(run):
     assert "across the beam" in text and "along the beam" in text and "rotation error" in text
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_run_writes_tiffs_and_the_calibrated_geometry(run):
     from hil.imaging.geometry_export import read_rtk_geometry
 
@@ -305,6 +307,7 @@ def test_run_writes_tiffs_and_the_calibrated_geometry(run):
     ET.parse(run_dir / "geometry" / "rtk_geometry.xml")
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_false_positive_rejection_raises_the_calibrated_count(run):
     sc, run_dir, records = run
     exp, cal = _views(records)

@@ -44,6 +44,7 @@ def test_the_bend_turns_leg_2_and_everything_on_it_about_the_flange_axis(bend):
     assert abs(prims["gripper_leg2"][:3, 2] @ rz[:3, 0]) == pytest.approx(1.0)
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_the_search_scores_a_design_as_the_planner_plans_it(tmp_path):
     """Stage 1's count for one design is the number of way-points the planner's own IK stage
     finds reachable for that gripper on the same views (here a plan at N_side = 5 is the

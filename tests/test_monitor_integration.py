@@ -161,7 +161,7 @@ def test_full_runs_with_an_empty_hutch_have_no_stops(tmp_path, kind):
     assert summary.complete and summary.executed == summary.planned - len(lost)
 
 
-@pytest.mark.parametrize("policy", ["resume", "abort"])
+@pytest.mark.parametrize("policy", [pytest.param("resume", marks=pytest.mark.slow), "abort"])  # resume: 30 s, slow
 def test_run_stop_is_journaled_then_resumed_or_aborted(tmp_path, policy):
     from drivers.robot_model import base_transform, forward_kinematics
     from hil.execution.acquisition import Acquisition, RunError

@@ -246,6 +246,7 @@ def test_volume_files_have_the_sample_frame_spacing_and_origin(fdk_both):
     assert summary["spacing_mm"] == SPACING and summary["peak_rss_mib"] > 0 and summary["times_s"]["total"] > 0
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_cg_reconstructs_the_sphere_and_the_outer_pass_keeps_the_holder_out(run_dir, tmp_path):
     # binning 2 (180 x 180 px): a fast CG; 30 iterations as the paper
     cg = _reconstruct(run_dir, tmp_path / "cg", method="cg", binning=2)

@@ -210,6 +210,7 @@ def test_roll_rotates_the_sample_about_the_beam_axis():
         np.testing.assert_allclose(lab_from_sample_rotation(d, roll + 2 * math.pi), r, atol=1e-12)
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_roll_zero_keeps_the_sample_axis_closest_to_lab_up():
     """At roll 0 the holder axis (sample z) points as high as any roll allows: compared with
     a sweep of 3600 rolls, and it is in the vertical plane of the beam (no lab y part)."""
