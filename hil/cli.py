@@ -212,6 +212,8 @@ def _run_or_usage(scenario: Scenario, run_dir: Path, resume: bool = False):
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    import subprocess
+
     from hil.execution.acquisition import new_run_dir, write_scenario
 
     if args.resume:
@@ -232,7 +234,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     finally:
         if viewer is not None:
             viewer.terminate()
-            viewer.wait(timeout=10)
+            try:
+                viewer.wait(timeout=10)
+            except subprocess.TimeoutExpired:  # a view that does not end on SIGTERM
+                viewer.kill()
+                viewer.wait()
             print(f"live view closed; replay it with: hil view {run_dir}")
     return 0 if summary is not None and summary.complete else 1
 
