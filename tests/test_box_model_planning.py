@@ -5,6 +5,7 @@ box's self-collision reflex where the default plan does."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from drivers.config import scenario_from_dict
 from drivers.errors import ArmError
@@ -53,6 +54,7 @@ def _box_self_collision_reflexes(sc, plan, run_dir):
             and "self_collision_avoidance_violation" in r["errors"]]
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_planning_against_the_box_model_avoids_its_reflexes(tmp_path):
     """A box with a 30 mm safety distance (a stricter box than the default, so this small
     acquisition shows the disagreement) trips on the plan made without its model, and not on

@@ -427,6 +427,7 @@ def _spherical_views(lab_geometry):
     return [(lab_geometry, m) for m in poses + gimbal_poses()] + [(skewed_geometry(), m) for m in poses[:5]]
 
 
+@pytest.mark.slow  # the default suite's time (CI's 15 minutes); scripts/test.sh --slow runs it
 def test_real_rtk_reads_our_xml_and_its_matrices_give_our_pixels(rtk, lab_geometry, tmp_path):
     itk, RTK = rtk
     views = _spherical_views(lab_geometry)
