@@ -85,7 +85,7 @@ def test_polychromatic_images_differ_from_monochromatic_only_through_the_object(
         sc = load_scenario(DEFAULT, (f"detector.spectrum='{spec}'", "detector.binning=16", "detector.noise=false"))
         fr = holder_frames(sc.holder, sc.sample)
         pose = np.linalg.inv(np.linalg.inv(fr["cylinder"]) @ fr["sample_centre"])
-        d = SimDetector(sc.lab, sc.payload, lambda: pose, binning=16, noise=False, spectrum=detector_spectrum(sc.detector), seed=sc.seed)
+        d = SimDetector(sc.lab, sc.payload, lambda pose=pose: pose, binning=16, noise=False, spectrum=detector_spectrum(sc.detector), seed=sc.seed)
         imgs[spec] = (d.render(pose).astype(float), d.render_flat().astype(float))
     (mono, flat_m), (poly, flat_p) = imgs["mono"], imgs["poly"]
     assert np.array_equal(flat_m, flat_p)

@@ -171,7 +171,7 @@ def test_circular_waypoints_lie_on_the_equator_equally_spaced(n):
 def test_waypoint_is_frozen_and_its_direction_read_only():
     w = sample_waypoints(TrajectoryConfig(n_side=1))[3]
     assert isinstance(w, Waypoint)
-    with pytest.raises(Exception):
+    with pytest.raises(AttributeError):  # dataclasses.FrozenInstanceError
         w.index = 5  # type: ignore[misc]
     with pytest.raises(ValueError):
         w.direction[0] = 2.0

@@ -278,7 +278,14 @@ def plot_profiles(path: Path, result: dict) -> None:
 # ---------------------------------------------------------------------------------------
 # the command
 
-def _toml(v) -> str:
+def cg_overrides(cfg) -> tuple[str, ...]:
+    """``--set`` overrides that reconstruct a run with the settings ``cfg`` (a
+    ReconstructionConfig), by CG whatever its method: the same for every run compared."""
+    return tuple(f"reconstruction.{k}={toml_value(v)}" for k, v in asdict(cfg).items() if k != "method") + (
+        "reconstruction.method='cg'",)
+
+
+def toml_value(v) -> str:
     """A scalar config value as TOML (strings as literal strings)."""
     return ("true" if v else "false") if isinstance(v, bool) else repr(v)
 
@@ -319,14 +326,13 @@ def compare_runs(runs: dict[str, Path], scenario: Scenario, out_dir: Path, views
     if next(iter(same.values())) != _phantom_key(scenario):
         raise CompareError("the runs' [holder], [sample] or [detector] differ from the comparison's scenario "
                            "(use the config the runs were made with)")
-    settings = tuple(f"reconstruction.{k}={_toml(v)}" for k, v in asdict(cfg).items() if k != "method")
     log(f"comparing with {keep} usable views each (of {counts}); cg, {cfg.iterations} iterations, "
         f"{cfg.size}^3 voxels of {cfg.spacing_mm:g} mm")
     volumes = {}
     recs = {}
     for kind, d in runs.items():
         rec = reconstruct_run(d, out_dir=out_dir / kind, log=log, progress=progress,
-                              overrides=settings + ("reconstruction.method='cg'",), max_views=keep)
+                              overrides=cg_overrides(cfg), max_views=keep)
         volumes[kind] = rec.volume
         recs[kind] = rec.summary
     log("ground truth on the grid ...")

@@ -45,7 +45,7 @@ from hil.execution.acquisition import write_scenario
 from hil.planning.completeness import coverage_for
 from hil.planning.plan_store import load_plan_file
 from hil.reconstruction import ReconstructionError, reconstruct_run
-from hil.studies.compare import metrics, truth_volume
+from hil.studies.compare import cg_overrides, metrics, truth_volume
 from hil.wiring import execute_run
 
 Log = Callable[[str], None]
@@ -87,10 +87,6 @@ def cases(ks: Sequence[int]) -> list[Case]:
     return [Case(v, int(k)) for k in ks for v in VARIANTS] + [Case("full", 0)]
 
 
-def _toml(v) -> str:
-    return ("true" if v else "false") if isinstance(v, bool) else repr(v)
-
-
 def _done(out_dir: Path) -> dict[str, dict]:
     path = out_dir / JOURNAL
     out: dict[str, dict] = {}
@@ -125,11 +121,10 @@ def _evaluate(case: Case, config: Path, overrides: Sequence[str], base: Scenario
     visited = plan.directions[np.asarray(plan.order, dtype=int)]
     completeness = coverage_for(base.selection, base.lab, visited).best() if len(visited) else 0.0
     cfg = base.reconstruction
-    settings = tuple(f"reconstruction.{k}={_toml(v)}" for k, v in asdict(cfg).items() if k != "method")
     t1 = time.perf_counter()
     try:
         rec = reconstruct_run(run_dir, out_dir=out_dir / "recon" / case.name, log=log, progress=progress,
-                              overrides=settings + ("reconstruction.method='cg'",))
+                              overrides=cg_overrides(cfg))
     except ReconstructionError as exc:
         raise StudyError(f"case {case.name}: {exc}") from None
     m = metrics({case.name: rec.volume}, truth, cfg.spacing_mm)
