@@ -1,4 +1,4 @@
-"""Timing of the FCI emulator under a long motion: spurious reflexes, late ticks, missed commands.
+"""Timing of the FCI emulator under a long motion and a load: period, late ticks, CPU, spurious reflexes.
 
 Each of ``--runs`` runs starts a fresh emulator (``python -m sim.fci_server``, scenario
 ``--config`` with ``faults=[]``, on its own random loopback address 127.x.y.z: libfranka
@@ -24,17 +24,29 @@ command), the minimum over every state of the motion (a stop condition that reco
 never stops) and after the motion (``read_state``); the commands the box missed and the
 longest run of them; the client's answer time (the server's log, from sending a state to
 its command's arrival) median, p99 and max; the CPU the rest of the machine used during
-the motion (cores busy, /proc/stat, minus the emulator's and this process's own CPU time),
-since the two cores are shared. Then a summary and a last line
+the motion (cores busy, /proc/stat, minus the emulator's, this process's and the load's own
+CPU time). The client's loop period: the time between two states the driver's loop read
+(``time.perf_counter()`` in a stop condition that never stops), median, p99 and max over
+the motion. The server's CPU (user + system, /proc/PID/stat) as % of one core: during the
+motion, and for ``--idle`` s with the client connected and no motion. The server's
+scheduling as its log says it (SCHED_FIFO and the pinned core where it may).
 
-    runs=10 spurious_reflexes=N late_ticks_pct=MAX_OVER_RUNS success_rate_min=MIN_OVER_RUNS missing_commands=TOTAL
+The load: ``--load`` busy processes (a Python loop each, default 1) run beside the client
+and the server throughout each run, so three processes compete for the two cores, as when
+a run shares its machine with other work.
+
+Then a summary, the rows of our column in docs/emulator.md's conformance table, and a last
+line (late ticks: the largest % of any run; periods pooled over every run; CPU the median
+over runs)
+
+    runs=10 spurious_reflexes=N success_rate_min=MIN missing_commands=TOTAL period_median_ms=...
+        period_p99_ms=... period_max_ms=... late_ticks_pct=... server_cpu_pct=... server_idle_cpu_pct=...
 
     .venv/bin/python benchmarks/emulator_timing.py [--runs 10] [--duration 60] [--seed S] [--spread 0.3]
-        [--config configs/default.toml] [--keep-logs DIR]
+        [--config configs/default.toml] [--load 1] [--idle 3] [--keep-logs DIR]
 
-Nothing is pinned: the server and the client (two processes) share the machine's cores, as
-they do in a hardware-in-the-loop run on it. Server logs go to a temporary directory,
-kept (and named) when a run fails, or always with ``--keep-logs``.
+Server logs go to a temporary directory, kept (and named) when a run fails, or always with
+``--keep-logs``.
 """
 
 from __future__ import annotations
@@ -74,6 +86,7 @@ from drivers.robot_model import home_rad, limits_for  # noqa: E402
 from hil.planning.timing import time_path, time_segment  # noqa: E402
 
 READY = re.compile(r"listening on ([\d.]+):1337 .*fault injection on udp ([\d.]+):(\d+)")
+SCHEDULING = re.compile(r"scheduling: (.*)")
 ANSWERS = re.compile(r"client answered in median ([\d.]+) ms, p99 ([\d.]+) ms, max ([\d.]+) ms")
 
 
@@ -198,19 +211,41 @@ class Emulator:
 # one run
 
 
-def cpu_times(server_pid: int) -> Optional[tuple[int, int]]:
-    """(busy clock ticks of the whole machine, clock ticks of the server and this process)."""
+def process_ticks(pid: int) -> int:
+    """Clock ticks of CPU (user + system) process ``pid`` has used (/proc/PID/stat)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])  # utime, stime
+
+
+def cpu_times(server_pid: int, load_pids: tuple[int, ...] = ()) -> Optional[tuple[int, int, int]]:
+    """(busy clock ticks of the whole machine, clock ticks of the server, clock ticks of the
+    server, this process and the load processes)."""
     try:
         with open("/proc/stat") as f:
             v = [int(x) for x in f.readline().split()[1:]]
-        ours = 0
-        for pid in (server_pid, os.getpid()):
-            with open(f"/proc/{pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-            ours += int(fields[11]) + int(fields[12])  # utime, stime
+        server = process_ticks(server_pid)
+        ours = server + sum(process_ticks(pid) for pid in (os.getpid(),) + tuple(load_pids))
     except (OSError, ValueError, IndexError):
         return None
-    return sum(v[:3]) + sum(v[5:8]), ours  # user nice system + irq softirq steal
+    return sum(v[:3]) + sum(v[5:8]), server, ours  # user nice system + irq softirq steal
+
+
+class Load:
+    """``n`` busy processes (a Python loop each), the load the emulator is measured under."""
+
+    def __init__(self, n: int):
+        self.procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+    @property
+    def pids(self) -> tuple[int, ...]:
+        return tuple(p.pid for p in self.procs)
+
+    def stop(self) -> None:
+        for p in self.procs:
+            p.kill()
+        for p in self.procs:
+            p.wait()
 
 
 @dataclass
@@ -233,6 +268,10 @@ class Run:
     answers: tuple = ()
     cycles: int = 0
     wall_s: float = 0.0
+    periods_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))  # client loop periods
+    server_cpu_pct: float = float("nan")  # during the motion, % of one core
+    server_idle_cpu_pct: float = float("nan")  # connected, no motion
+    scheduling: str = ""  # what the server says of its scheduling
     warnings: list = field(default_factory=list)
 
     def pct(self, n: int) -> float:
@@ -242,24 +281,35 @@ class Run:
 def one_run(k: int, args, scenario, traj, home: np.ndarray, logdir: Path) -> Run:
 
     run = Run(k)
+    load = Load(args.load)
     emu = Emulator(Path(args.config), logdir, f"run{k:02d}").start()
     sc = load_scenario(args.config, ("faults=[]", "driver.arm='franka'", f"driver.host='{emu.host}'",
                                      "driver.realtime='ignore'"))
     driver = None
+    clk = os.sysconf("SC_CLK_TCK")
     try:
         driver = franka_arm(sc)
         st = driver.read_state()
         if st.robot_mode.name != "IDLE" or st.current_errors or np.abs(st.q - home).max() > 1e-5:
             raise RuntimeError(f"fresh emulator not at rest at home: {st.robot_mode.name} {st.current_errors} "
                                f"q {np.round(st.q, 5).tolist()}")
+        # the server's CPU while a client is connected and no motion runs (it streams states)
+        c0, t0 = process_ticks(emu.proc.pid), time.perf_counter()
+        time.sleep(args.idle)
+        run.server_idle_cpu_pct = 100.0 * (process_ticks(emu.proc.pid) - c0) / (clk * (time.perf_counter() - t0))
+        stamps = np.zeros(traj.n_cycles + 60_000)  # perf_counter() at each state the loop read
         seen = {"min": 1.0, "n": 0}
 
         def record(state) -> None:  # a stop condition that never stops
-            seen["n"] += 1
-            seen["min"] = min(seen["min"], state.control_command_success_rate)
+            n = seen["n"]
+            if n < len(stamps):
+                stamps[n] = time.perf_counter()
+            seen["n"] = n + 1
+            if state.control_command_success_rate < seen["min"]:
+                seen["min"] = state.control_command_success_rate
             return None
 
-        cpu0 = cpu_times(emu.proc.pid)
+        cpu0 = cpu_times(emu.proc.pid, load.pids)
         t0 = time.perf_counter()
         try:
             res = driver.execute(traj, stop_condition=record)
@@ -273,10 +323,12 @@ def one_run(k: int, args, scenario, traj, home: np.ndarray, logdir: Path) -> Run
             run.result = f"error: {type(exc).__name__}"
             run.detail = str(exc)
         run.wall_s = time.perf_counter() - t0
-        cpu1 = cpu_times(emu.proc.pid)
+        cpu1 = cpu_times(emu.proc.pid, load.pids)
         if cpu0 is not None and cpu1 is not None:
-            busy, ours = cpu1[0] - cpu0[0], cpu1[1] - cpu0[1]
-            run.other_cores = max(busy - ours, 0.0) / (os.sysconf("SC_CLK_TCK") * run.wall_s)
+            busy, ours = cpu1[0] - cpu0[0], cpu1[2] - cpu0[2]
+            run.other_cores = max(busy - ours, 0.0) / (clk * run.wall_s)
+            run.server_cpu_pct = 100.0 * (cpu1[1] - cpu0[1]) / (clk * run.wall_s)
+        run.periods_ms = np.diff(stamps[:min(seen["n"], len(stamps))]) * 1e3
         run.rate_during = seen["min"] if seen["n"] else float("nan")
         try:
             run.rate_after = driver.read_state().control_command_success_rate
@@ -293,7 +345,10 @@ def one_run(k: int, args, scenario, traj, home: np.ndarray, logdir: Path) -> Run
         del driver
         gc.collect()  # pylibfranka's connection closes before the server stops
         rc = emu.stop()
+        load.stop()
     text = emu.stderr()
+    sched = SCHEDULING.search(text)
+    run.scheduling = sched.group(1) if sched else "not reported"
     m = ANSWERS.search(text)
     if m:
         run.answers = tuple(float(g) for g in m.groups())
@@ -311,6 +366,11 @@ def fmt(v: float, spec: str) -> str:
     return "n/a" if v != v else format(v, spec)
 
 
+def pctl(values: np.ndarray, q: float) -> float:
+    """The q-th percentile of ``values`` (100: the max), NaN when there are none."""
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
@@ -319,6 +379,10 @@ def main() -> int:
     ap.add_argument("--spread", type=float, default=0.3, help="way-points within +- this of home, rad")
     ap.add_argument("--config", default=str(REPO / "configs" / "default.toml"))
     ap.add_argument("--keep-logs", default=None, help="directory for the server logs (kept)")
+    ap.add_argument("--load", type=int, default=1,
+                    help="busy processes (a Python loop each) running beside client and server (default 1)")
+    ap.add_argument("--idle", type=float, default=3.0,
+                    help="s the server's idle CPU is measured with the client connected (default 3)")
     args = ap.parse_args()
     import pylibfranka  # noqa: F401 - fail early without it
     import importlib.metadata as md
@@ -335,7 +399,7 @@ def main() -> int:
     else:
         logdir = Path(tempfile.mkdtemp(prefix="emulator_timing_"))
 
-    print(f"machine: {describe('not pinned (emulator and client processes share the cores)', f'numpy {np.__version__}, pylibfranka ' + md.version('pylibfranka'))}")
+    print(f"machine: {describe(f'{args.load} busy process(es) beside the emulator and the client', f'numpy {np.__version__}, pylibfranka ' + md.version('pylibfranka'))}")
     print(f"path: seed {seed}, {len(wps)} way-points within +-{args.spread} rad of home, rest-to-rest pieces at "
           f"speed factor {scenario.speed_factor}: {traj.n_cycles} cycles ({(traj.n_cycles - 1) * 1e-3:.1f} s); "
           f"in-process box with the lab: finished, self-collision clearance >= {clearance * 1e3:.1f} mm")
@@ -352,19 +416,25 @@ def main() -> int:
         runs.append(r)
         log(f"run {k}/{args.runs}: {r.result}{' ' + ','.join(r.flags) if r.flags else ''} in {r.wall_s:.1f} s; "
             f"{r.ticks} ticks, {r.late} late, {r.overdue} overdue, {r.missing} missing (longest {r.longest}), "
-            f"success rate min {fmt(r.rate_during, '.4f')}, other CPU {fmt(r.other_cores, '.2f')} cores")
+            f"success rate min {fmt(r.rate_during, '.4f')}, other CPU {fmt(r.other_cores, '.2f')} cores; "
+            f"client period p99 {fmt(pctl(r.periods_ms, 99), '.3f')} ms, max {fmt(pctl(r.periods_ms, 100), '.2f')} ms; "
+            f"server CPU {fmt(r.server_cpu_pct, '.1f')} % in motion, {fmt(r.server_idle_cpu_pct, '.1f')} % idle; "
+            f"server scheduling: {r.scheduling}")
         if r.reflex or not r.result.startswith("completed"):
             log(f"  {r.detail}")
             for ln in r.warnings[-30:]:
                 log(f"  server: {ln}")
 
-    print("| run | result | other CPU (cores) | motion ticks | late ticks | max late ms | overdue | max sent ms "
+    print("| run | result | other CPU (cores) | client period median / p99 / max ms | server CPU motion / idle % "
+          "| motion ticks | late ticks | max late ms | overdue | max sent ms "
           "| success rate min during | after | missing | longest run | answer median / p99 / max ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in runs:
         res = r.result + (f" ({', '.join(r.flags)})" if r.flags else "")
         ans = " / ".join(f"{v:.2f}" for v in r.answers) if r.answers else "n/a"
-        print(f"| {r.k} | {res} | {fmt(r.other_cores, '.2f')} | {r.ticks} | {r.late} ({fmt(r.pct(r.late), '.3f')} %) "
+        per = " / ".join(fmt(pctl(r.periods_ms, q), ".3f") for q in (50, 99, 100))
+        print(f"| {r.k} | {res} | {fmt(r.other_cores, '.2f')} | {per} | {fmt(r.server_cpu_pct, '.1f')} / "
+              f"{fmt(r.server_idle_cpu_pct, '.1f')} | {r.ticks} | {r.late} ({fmt(r.pct(r.late), '.3f')} %) "
               f"| {fmt(r.max_late_ms, '.3f')} | {r.overdue} ({fmt(r.pct(r.overdue), '.3f')} %) "
               f"| {fmt(r.max_sent_ms, '.3f')} | {fmt(r.rate_during, '.4f')} | {fmt(r.rate_after, '.4f')} "
               f"| {r.missing} | {r.longest} | {ans} |")
@@ -376,6 +446,15 @@ def main() -> int:
     rate_min = min((min(r.rate_during, r.rate_after) for r in runs
                     if r.rate_during == r.rate_during and r.rate_after == r.rate_after), default=float("nan"))
     missing = sum(r.missing for r in runs)
+    periods = np.concatenate([r.periods_ms for r in runs]) if runs else np.zeros(0)
+    late_pooled = 100.0 * sum(r.late for r in runs) / max(sum(r.ticks for r in runs), 1)
+    cpu_motion = float(np.median([r.server_cpu_pct for r in runs])) if runs else float("nan")
+    cpu_idle = float(np.median([r.server_idle_cpu_pct for r in runs])) if runs else float("nan")
+    print(f"\nclient loop period over every run's motion ({len(periods)} periods): median "
+          f"{fmt(pctl(periods, 50), '.3f')} ms, p99 {fmt(pctl(periods, 99), '.3f')} ms, max {fmt(pctl(periods, 100), '.2f')} ms; "
+          f"{int(np.sum(periods > 5.0))} periods over 5 ms; late ticks {late_pooled:.3f} % of all motion ticks; "
+          f"server CPU (% of one core, median over runs) {cpu_motion:.1f} during the motion, {cpu_idle:.1f} "
+          f"connected and idle; server scheduling: {runs[0].scheduling if runs else 'n/a'}")
     print(f"\nsummary: {len(runs) - len(reflexes) - len(failed)}/{len(runs)} completed, {len(reflexes)} spurious "
           f"reflex(es){f', {len(failed)} other failure(s)' if failed else ''}; late ticks at most "
           f"{fmt(late_pct, '.3f')} % of a run's motion ticks (max lateness {fmt(max(r.max_late_ms for r in runs), '.3f')} "
@@ -393,8 +472,14 @@ def main() -> int:
         print(f"server logs: {logdir}")
     else:
         shutil.rmtree(logdir, ignore_errors=True)
-    print(f"runs={len(runs)} spurious_reflexes={len(reflexes)} late_ticks_pct={late_pct:.3f} "
-          f"success_rate_min={rate_min:.4f} missing_commands={missing}")
+    print("\nfor docs/emulator.md's conformance table (ours):\n"
+          f"| client loop period median / p99 / max (ms) | {pctl(periods, 50):.3f} / {pctl(periods, 99):.3f} / "
+          f"{pctl(periods, 100):.2f} |\n| server CPU idle / during a motion (% of one core) | {cpu_idle:.1f} / "
+          f"{cpu_motion:.1f} |\n| late ticks, worst run (%) | {fmt(late_pct, '.3f')} |\n")
+    print(f"runs={len(runs)} spurious_reflexes={len(reflexes)} success_rate_min={rate_min:.4f} "
+          f"missing_commands={missing} period_median_ms={pctl(periods, 50):.3f} period_p99_ms={pctl(periods, 99):.3f} "
+          f"period_max_ms={pctl(periods, 100):.2f} late_ticks_pct={late_pct:.3f} server_cpu_pct={cpu_motion:.1f} "
+          f"server_idle_cpu_pct={cpu_idle:.1f}")
     return 0
 
 

@@ -179,6 +179,11 @@ class CommandStream:
         whether it is the last one (the reference's last row, with no return in progress)."""
         if self.tick0 is None:  # the first command of the motion: row 0
             self.tick0 = tick + 1
+            if float(np.max(np.abs(np.asarray(q_d, dtype=float) - self.ref[0]))) > MATCH_TOL_RAD:
+                # the reference starts off the box's desired position (planned from the measured
+                # q of an arm that yields to a contact): start at q_d, as the box requires, and
+                # return to the reference jerk-limited
+                self._plan_return(tick, box_history(q_d, dq_d, ddq_d, self.dt))
         elif not self._box_has_our_command(tick, q_d):
             self._plan_return(tick, box_history(q_d, dq_d, ddq_d, self.dt))
         nxt = tick + 1

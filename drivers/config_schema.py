@@ -189,9 +189,14 @@ class BoxConfig:
         "before communication_constraints_violation", 0, 1000)
     min_success_rate: float = _f(0.0, "",
         "ASSUMPTION: reflex when control_command_success_rate over 100 cycles falls below this", 0.0, 1.0)
-    contact_stiffness_n_per_m: float = _f(20000.0, "N/m", "contact stiffness: force per m of penetration",
-                                          1.0, 1e8)
+    contact_stiffness_n_per_m: float = _f(1e6, "N/m",
+        "contact stiffness of the lab's bodies: force per m of penetration (rigid next to the arm, whose "
+        "own stiffness under the joint impedance is 1e4 to 1e5 N/m at the flange)", 1.0, 1e8)
     torque_noise_nm: float = _f(0.0, "Nm", "std of the noise on the external torque estimate", 0.0, 10.0)
+    joint_stiffness_nm_per_rad: tuple[float, ...] = _f(
+        (3000, 3000, 3000, 2500, 2500, 2000, 2000), "Nm/rad",
+        "joint impedance stiffness K_theta J1..J7 until a client sets its own (setJointImpedance): how far "
+        "the arm yields to a contact", 0.0, 1e5, True, length=7)
     lower_torque_nm: tuple[float, ...] = _f((20, 20, 18, 18, 16, 14, 12), "Nm",
                                             "contact-flag torque thresholds J1..J7", 0.0, 1000.0, True, length=7)
     upper_torque_nm: tuple[float, ...] = _f((20, 20, 18, 18, 16, 14, 12), "Nm",
@@ -431,6 +436,11 @@ class EmulatorConfig:
     busy_grace_s: float = _f(1.0, "s", "FCI emulator: how long a second client waits for the first to leave "
                              "before it is refused", 0.0, 60.0)
     lab: bool = _f(True, "", "FCI emulator: run the pybullet lab (contact reflexes, obstacle faults)")
+    realtime: bool = _f(True, "", "FCI emulator: run the 1 kHz loop in SCHED_FIFO on a pinned core where the "
+                        "process may (root or CAP_SYS_NICE; the log says when it may not)")
+    rt_priority: int = _f(80, "", "FCI emulator: SCHED_FIFO priority of the loop (libfranka's own control "
+                          "thread asks for the maximum, 99)", 1, 99)
+    cpu: int = _f(-1, "", "FCI emulator: the core the loop is pinned to (-1: the last core it may use)", -1, 1023)
 
 
 @dataclass(frozen=True)

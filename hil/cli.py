@@ -19,6 +19,7 @@
         reconstructed by CG and measured against the phantom's ground truth
     hil demo [--config FILE] [--set ...]                   the timed multi-segment demo motion
     hil emulator [--config FILE] [--set ...] [--host ADDR] the FCI emulator (for driver.arm = franka)
+    hil emulator --check HOST [--timeout S]               is an FCI server at HOST ready? (exit 0 / 1)
     hil config check|show|keys [--config FILE] [--set ...] validate, print, list keys
 
 Exit codes: 0 success, 1 the arm or the run failed, 2 bad input (config, arguments).
@@ -140,6 +141,10 @@ def _parser() -> argparse.ArgumentParser:
     em.add_argument("--host", default=None, help="address to bind (default: emulator.host, loopback)")
     em.add_argument("--fault-port", type=int, default=None,
                     help="UDP fault-injection port on loopback (default: emulator.fault_port)")
+    em.add_argument("--check", metavar="HOST", default=None,
+                    help="do not serve: check that an FCI server (emulator or robot) at HOST is ready (the client's "
+                         "handshake until a robot state arrives); exit 0 if so, 1 with the reason otherwise")
+    em.add_argument("--timeout", type=float, default=5.0, help="with --check: s the check may take (default 5)")
     cp = sub.add_parser("config", help="validate or print a scenario, or list every key")
     cp.add_argument("action", choices=("check", "show", "keys"))
     scenario_args(cp, gui=False)
@@ -476,6 +481,9 @@ def _cmd_emulator(args: argparse.Namespace) -> int:
     the simulator's, not the application's, so hil does not import it."""
     import os
 
+    if args.check is not None:  # the probe is an FCI client of the simulator package's protocol
+        os.execv(sys.executable, [sys.executable, "-m", "sim.fci_server", "--check", args.check,
+                                  "--timeout", str(args.timeout)])
     scenario = _load(args)  # validate here: bad input gets exit code 2 before anything starts
     argv = [sys.executable, "-m", "sim.fci_server", "--config", str(args.config)]
     for o in args.overrides:

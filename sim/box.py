@@ -8,7 +8,8 @@ differences of the commands (velocity_limits_violation, velocity_discontinuity,
 acceleration_discontinuity); the start pose of the first command; self-collision of the
 command extrapolated over a short horizon, on the box's own model (Franka's published
 self-collision volumes and the holder, each radius plus a safety distance: ``sim.franka_sc``);
-contact reflexes from external torques estimated from lab contacts; and missing commands,
+contact reflexes from external torques estimated from lab contacts, the arm yielding to a
+contact under the joint impedance's stiffness (``sim.contacts``); and missing commands,
 bridged by constant-acceleration extrapolation for ``box.bridge_cycles`` cycles before
 communication_constraints_violation.
 
@@ -25,25 +26,24 @@ are identical to a cycle-by-cycle evaluation (the tests compare both).
 from __future__ import annotations
 
 import hashlib
-import math
 from typing import Callable, Optional, Sequence
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from drivers.base import ArmState, CollisionBehavior, FiredFault, RobotMode
 from drivers.config import BoxConfig, FaultConfig, Payload, RobotConfig
 from drivers.errors import ERROR_INDEX, NO_ERRORS, CommandRejected, ErrorFlags
 from drivers.robot_model import forward_kinematics, limits_for
 from sim.box_faults import FaultSchedule, ScheduledFault
-from sim.box_records import DT, CycleLog, MotionOutcome
+from sim.box_records import DT, CycleLog, CycleRing, MotionOutcome
+from sim.box_rest import BrakeAndRecover
 from sim.contacts import ContactModel, point_jacobian
 from sim.franka_sc import box_self_collision_model
 
 CHUNK = 1000  # cycles evaluated together
 
 
-class ControllerBox(FaultSchedule):
+class ControllerBox(FaultSchedule, BrakeAndRecover):
     """The emulated box for one arm.
 
     Args:
@@ -64,6 +64,10 @@ class ControllerBox(FaultSchedule):
         self.cfg = cfg
         self.robot = robot
         self.limits = limits_for(robot.model)
+        tol = 1.0 + cfg.limit_tolerance
+        lim = self.limits  # what _step_one compares with, as arrays once
+        self._fast_limits = tuple(np.asarray(x, dtype=float) for x in
+                                  (lim.q_min, lim.q_max, lim.dq_max * tol, lim.ddq_max * tol, lim.dddq_max * tol))
         self.rng = np.random.default_rng(seed)
         self.base = np.array(base, dtype=float)
         # the box's own model: Franka's published self-collision volumes and the holder,
@@ -82,6 +86,10 @@ class ControllerBox(FaultSchedule):
         self.cycle = 0
         self.q_c = q0.copy()  # last command (desired position)
         self.offset = np.zeros(7)  # measured minus commanded position (joint offset faults)
+        # where the arm is minus where it is commanded (plus offset): it yields to contacts and
+        # external forces under the joint impedance's stiffness
+        self.deflection = np.zeros(7)
+        self.joint_stiffness = np.array(cfg.joint_stiffness_nm_per_rad, dtype=float)  # Nm/rad
         self.dq = np.zeros(7)
         self.ddq = np.zeros(7)
         self._hist = np.tile(q0, (3, 1))  # last three commands, oldest first
@@ -111,7 +119,7 @@ class ControllerBox(FaultSchedule):
         self.events: list[str] = []
         self.record = record
         self._log_parts: list[CycleLog] = []
-        self._tail = CycleLog.empty()
+        self._tail_ring = CycleRing(cfg.log_tail_cycles)  # the log's newest cycles (``_tail``)
         self._digest = hashlib.sha256()
         self.log(f"box up: model {robot.model}, seed {seed}, self-collision "
                  f"{'on' if self.self_collision_enabled else 'off'} (margin {cfg.self_collision_margin_m} m, "
@@ -125,7 +133,14 @@ class ControllerBox(FaultSchedule):
 
     @property
     def q(self) -> np.ndarray:
-        """Measured joint positions, rad."""
+        """Measured joint positions, rad: the command, a joint offset fault's and the arm's
+        deflection in contact."""
+        return self.q_c + self.offset + self.deflection
+
+    @property
+    def q_desired(self) -> np.ndarray:
+        """The position the joint impedance holds the arm at (the last command plus any joint
+        offset), rad; a new motion's first command must match it."""
         return self.q_c + self.offset
 
     def log(self, text: str) -> None:
@@ -137,7 +152,7 @@ class ControllerBox(FaultSchedule):
 
     def _refresh_mode(self) -> None:
         if self.mode != RobotMode.MOVE:
-            self._pass_time(self.cycle, self.cycle, "idle")  # faults due now (e.g. at_s = 0)
+            self._pass_time(self.cycle, self.cycle, "idle", rows=False)  # faults due now (e.g. at_s = 0)
             self._settle_user_stop()
         if self.mode == RobotMode.USER_STOPPED and 0 <= self._user_stop_until <= self.cycle:
             self.mode = RobotMode.REFLEX if self.errors else RobotMode.IDLE
@@ -145,9 +160,9 @@ class ControllerBox(FaultSchedule):
 
     def state(self) -> ArmState:
         self._refresh_mode()
-        return ArmState(self.time_s, self.q.copy(), self.dq.copy(), self.q_c.copy(), self.tau_ext.copy(),
+        return ArmState(self.time_s, self.q, self.dq.copy(), self.q_c.copy(), self.tau_ext.copy(),
                         self.mode, self.errors, self.last_motion_errors,
-                        float(self._received.mean()))
+                        np.count_nonzero(self._received) / len(self._received))
 
     def _append_log(self, part: CycleLog) -> None:
         if not len(part):
@@ -157,7 +172,12 @@ class ControllerBox(FaultSchedule):
         self._digest.update(np.ascontiguousarray(rows).tobytes())
         if self.record:
             self._log_parts.append(part)
-        self._tail = CycleLog.concat([self._tail, part]).tail(self.cfg.log_tail_cycles)
+        self._tail_ring.append(part)
+
+    @property
+    def _tail(self) -> CycleLog:
+        """The last ``box.log_tail_cycles`` cycles of state."""
+        return self._tail_ring.log()
 
     @property
     def cycle_log(self) -> CycleLog:
@@ -178,6 +198,34 @@ class ControllerBox(FaultSchedule):
         self.log(f"collision behavior set: upper torque {list(behavior.upper_torque_nominal)} Nm, "
                  f"upper force {list(behavior.upper_force_nominal)}")
 
+    def set_joint_impedance(self, stiffness: Sequence[float]) -> None:
+        """The joint impedance controller's stiffness K_theta, Nm/rad per joint (libfranka's
+        ``setJointImpedance``): how far the arm yields to a contact. At rest the arm settles
+        anew against what it touches.
+
+        Raises:
+            ValueError: not 7 finite values > 0.
+            CommandRejected: during a motion.
+        """
+        k = np.asarray(stiffness, dtype=float)
+        if k.shape != (7,) or not np.all(np.isfinite(k)) or np.any(k <= 0):
+            raise ValueError(f"joint stiffness {np.asarray(stiffness).tolist()}: needs 7 finite values > 0 Nm/rad")
+        if self.mode == RobotMode.MOVE:
+            raise CommandRejected("set_joint_impedance during a motion", self.mode.name, self.errors)
+        self.joint_stiffness = k
+        self._settle_at_rest()
+        self.log(f"joint impedance set: K_theta {k.tolist()} Nm/rad")
+
+    def _settle_at_rest(self) -> None:
+        """At rest: where the arm yields to against the lab (deflection, contact torque)."""
+        if self.contact_enabled and self.contacts is not None:
+            tau, _, self.deflection, _ = self.contacts.settle(self.q_desired, self.joint_stiffness)
+            self.tau_ext = tau
+            self.contacts.reset()
+        else:
+            self.deflection = np.zeros(7)
+            self.tau_ext = np.zeros(7)
+
     def set_self_collision_check(self, enabled: bool) -> None:
         """Switch the internal self-collision check (for benchmarks and tests)."""
         self.self_collision_enabled = enabled
@@ -190,10 +238,15 @@ class ControllerBox(FaultSchedule):
         if self.mode == RobotMode.MOVE:
             raise CommandRejected("idle during a motion", self.mode.name, self.errors)
         end = self.cycle + int(round(duration_s / DT))
-        self._apply_lab_events(end)
+        if self._lab_events:
+            self._apply_lab_events(end)
         if end > self.cycle:
-            self._pass_time(self.cycle + 1, end, "idle")
-            self.phases.append(("idle", self.cycle + 1, end, self.motion_index))
+            self._pass_time(self.cycle + 1, end, "idle", rows=False)
+            last = self.phases[-1] if self.phases else None
+            if last is not None and last[0] == "idle" and last[2] == self.cycle and last[3] == self.motion_index:
+                self.phases[-1] = ("idle", last[1], end, self.motion_index)  # one idle stretch, one entry
+            else:
+                self.phases.append(("idle", self.cycle + 1, end, self.motion_index))
         self.cycle = end
         self._refresh_mode()
 
@@ -214,7 +267,7 @@ class ControllerBox(FaultSchedule):
             # starts from where the sensors say the arm is (the driver plans from there)
             self.log(f"Move: the new motion starts from the measured position (joint offsets "
                      f"{np.round(self.offset, 4).tolist()} rad taken up)")
-            self.q_c = self.q.copy()
+            self.q_c = self.q_desired.copy()
             self.offset = np.zeros(7)
         self._hist = np.tile(self.q_c, (3, 1))
         self.self_collision.reset()
@@ -254,6 +307,8 @@ class ControllerBox(FaultSchedule):
             commands = np.vstack([commands, np.repeat(commands[-1:], 3, axis=0)])
             miss_all = np.concatenate([miss_all, np.zeros(3, dtype=bool)])
         total = len(commands)
+        if total == 1 and stop_condition is None and self._step_one(commands[0], bool(miss_all[0])):
+            return MotionOutcome("running", 1)  # the FCI server's 1 kHz tick: one cycle, nothing to report
         pos = 0
         while pos < total:
             m = min(CHUNK, total - pos)
@@ -272,7 +327,7 @@ class ControllerBox(FaultSchedule):
             self.ddq[:] = 0.0
             self.log(f"Idle: motion {self.motion_index} finished after {self.cycle - self._motion_start} cycles")
             return MotionOutcome("finished", n, tail=self._tail)
-        return MotionOutcome("running", n, tail=self._tail)
+        return MotionOutcome("running", n)  # the tail only with an ending (cheap at 1 kHz)
 
     def stop_motion(self, reason: str = "stop requested") -> MotionOutcome:
         """Brake a running motion to rest (libfranka's StopMove); the box ends Idle."""
@@ -284,6 +339,71 @@ class ControllerBox(FaultSchedule):
         self.log(f"Idle: motion {self.motion_index} stopped ({reason}); braked in {n} cycles")
         self._settle_user_stop()
         return MotionOutcome("stopped", 0, stop_reason=reason, tail=self._tail)
+
+    # ------------------------------------------------------------------ one cycle, fast
+    def _step_one(self, row: np.ndarray, missing: bool) -> bool:
+        """One cycle of a running motion without ``_chunk``'s block machinery (the FCI
+        server streams one command per tick). It takes only the common case: no fault due, no
+        lab event, not the first command, no noise or success-rate floor, and every check
+        passing; then it commits the cycle exactly as ``_chunk`` would (the same arithmetic in
+        the same order, so the state log and its digest are bit for bit the same) and returns
+        True. Anything else returns False before committing, and ``_chunk`` takes the cycle.
+        The checks' models keep only proven clearances, so a cycle seen here first and then
+        by ``_chunk`` comes out the same."""
+        cfg = self.cfg
+        c0 = self.cycle + 1
+        if (self._first_command or self._lab_events or cfg.min_success_rate > 0 or cfg.torque_noise_nm > 0
+                or any(not f.done and not f.deferred and 0 <= f.cycle <= c0 for f in self.faults)):
+            return False
+        hist = self._hist
+        if missing:
+            if self._missing_run + 1 > cfg.bridge_cycles:
+                return False
+            cmd = 3 * hist[-1] - 3 * hist[-2] + hist[-3]  # constant acceleration, as _chunk
+        else:
+            cmd = np.array(row, dtype=float)
+        h0, h1, h2 = hist
+        v1, v2, v = (h1 - h0) / DT, (h2 - h1) / DT, (cmd - h2) / DT
+        a1, a = (v2 - v1) / DT, (v - v2) / DT
+        j = (a - a1) / DT
+        meas = cmd + self.offset
+        q_lo, q_hi, vmax, amax, jmax = self._fast_limits
+        if ((cmd < q_lo) | (cmd > q_hi) | (meas < q_lo) | (meas > q_hi) | (np.abs(v) > vmax)
+                | (np.abs(a) > amax) | (np.abs(j) > jmax)).any():
+            return False
+        if self.self_collision_enabled:
+            hz = cfg.self_collision_lookahead_s
+            q_ext = meas + v * hz + 0.5 * a * hz * hz
+            if self.self_collision.first_collision(q_ext[None])[0] >= 0:
+                return False
+        tau = np.zeros(7)
+        defl = np.zeros(7)
+        if self.contact_enabled and self.contacts is not None:
+            t_c, w_c, _touches, d_c = self.contacts.scan(meas[None], self.joint_stiffness)
+            if t_c.any() or w_c.any():
+                accel = np.abs(a).max() > 1e-3
+                b = self.behavior
+                up_t = np.asarray(b.upper_torque_acceleration if accel else b.upper_torque_nominal)
+                up_f = np.asarray(b.upper_force_acceleration if accel else b.upper_force_nominal)
+                if (np.abs(t_c[0]) > up_t).any() or (np.abs(w_c[0]) > up_f).any():
+                    return False
+            tau = tau + t_c[0]
+            defl = defl + d_c[0]
+        meas = meas + defl
+        # commit, as _chunk does for one row
+        self.deflection = defl
+        self._hist = np.vstack([hist[1:], cmd])
+        self.q_c = cmd.copy()
+        self.dq = v.copy()
+        self.ddq = a.copy()
+        self.tau_ext = tau
+        self._missing_run = self._missing_run + 1 if missing else 0
+        self._received = np.concatenate([self._received, [not missing]])[-100:]
+        self._first_command = False
+        self._append_log(CycleLog(np.array([c0 * DT]), meas[None], v[None], cmd[None], tau[None],
+                                  np.full(1, int(RobotMode.MOVE), dtype=np.int8)))
+        self.cycle = c0
+        return True
 
     # ------------------------------------------------------------------ one chunk
     def _chunk(self, cmd: np.ndarray, miss: np.ndarray, stop_condition) -> Optional[MotionOutcome]:
@@ -356,6 +476,8 @@ class ControllerBox(FaultSchedule):
         tol = 1.0 + cfg.limit_tolerance
 
         def first(mask2d: np.ndarray, flag: str, what: str, values: np.ndarray, lo, hi, prio: int) -> None:
+            if not mask2d.any():  # the common case, cheaply
+                return
             rows = np.flatnonzero(mask2d.any(axis=1))
             if len(rows):
                 r = int(rows[0])
@@ -366,11 +488,11 @@ class ControllerBox(FaultSchedule):
                                               f"allowed [{lo_r:.4f}, {hi_r:.4f}]"))
 
         if self._first_command:
-            dev = np.abs(cmd[0] - self.q)
+            dev = np.abs(cmd[0] - self.q_desired)  # the real box checks against q_d
             if np.any(dev > cfg.start_pose_tolerance_rad):
                 jnt = int(np.argmax(dev))
                 return self._abort(0, [(0, 2, "joint_position_motion_generator_start_pose_invalid",
-                                        f"first command differs from the measured position by {dev[jnt]:.5f} rad "
+                                        f"first command differs from the desired position q_d by {dev[jnt]:.5f} rad "
                                         f"at joint {jnt + 1} (tolerance {cfg.start_pose_tolerance_rad} rad)")], c0)
         cmd_out = (cmd < lim.q_min) | (cmd > lim.q_max)
         first(cmd_out, "joint_motion_generator_position_limits_violation", "commanded position (rad)", cmd,
@@ -412,10 +534,12 @@ class ControllerBox(FaultSchedule):
         # external torques: contacts with the lab, injected forces, noise
         tau = np.zeros((n, 7))
         wrench = np.zeros((n, 6))
+        defl = np.zeros((n, 7))  # the arm yields to contacts and forces: where it is minus meas
         if self.contact_enabled and self.contacts is not None and e > 0:  # contact_enabled: contacts exist
-            t_c, w_c, touches = self.contacts.scan(meas[:e])
+            t_c, w_c, _touches, d_c = self.contacts.scan(meas[:e], self.joint_stiffness)
             tau[:e] += t_c
             wrench[:e] += w_c
+            defl[:e] += d_c
         if forces and e > 0:  # (with e = 0 no force row is before the first event)
             rb = self.base[:3, :3]
             frames = forward_kinematics(meas[:e], self.base)
@@ -423,9 +547,12 @@ class ControllerBox(FaultSchedule):
                 for r in range(start, min(end, e)):
                     fr = frames[r]
                     point = fr[link][:3, 3]
-                    tau[r] += point_jacobian(fr, link, point).T @ force
+                    t_f = point_jacobian(fr, link, point).T @ force
+                    tau[r] += t_f
+                    defl[r] += t_f / self.joint_stiffness
                     wrench[r, :3] += rb.T @ force
                     wrench[r, 3:] += rb.T @ np.cross(point - fr[8][:3, 3], force)
+        meas = meas + defl
         if cfg.torque_noise_nm > 0:
             tau += self.rng.normal(0.0, cfg.torque_noise_nm, size=(n, 7))
         if e > 0:
@@ -454,6 +581,8 @@ class ControllerBox(FaultSchedule):
         # commit rows [0, ncommit)
         if last >= 0:
             self.offset = offsets[last].copy()  # an offset at the failing cycle happened too
+        if ncommit > 0:
+            self.deflection = defl[ncommit - 1].copy()
         if ncommit > 0:
             self._hist = h[ncommit:ncommit + 3]
             self.q_c = cmd[ncommit - 1].copy()
@@ -531,98 +660,6 @@ class ControllerBox(FaultSchedule):
             if f.started and not f.done:
                 f.done = True
         self.phases.append(("motion", self._motion_start + 1, self.cycle, self.motion_index))
-
-    # ------------------------------------------------------------------ braking
-    def _brake(self, mode: RobotMode) -> int:
-        """Bring the arm from its current velocity to rest within its acceleration and jerk
-        limits; logs the braking cycles under ``mode``. Returns the number of cycles."""
-        if not np.any(np.abs(self.dq) > 1e-12) and not np.any(np.abs(self.ddq) > 1e-12):
-            self.self_collision.reset()
-            return 0
-        lim = self.limits
-        inp = InputParameter(7)
-        inp.control_interface = ControlInterface.Velocity
-        inp.synchronization = Synchronization.No
-        inp.current_position = list(self.q_c)
-        inp.current_velocity = list(np.clip(self.dq, -lim.dq_max, lim.dq_max))
-        inp.current_acceleration = list(np.clip(self.ddq, -lim.ddq_max, lim.ddq_max))
-        inp.target_velocity = [0.0] * 7
-        inp.target_acceleration = [0.0] * 7
-        inp.max_velocity = list(lim.dq_max)
-        inp.max_acceleration = list(lim.ddq_max)
-        inp.max_jerk = list(lim.dddq_max)
-        traj = Trajectory(7)
-        res = Ruckig(7).calculate(inp, traj)
-        if res not in (Result.Working, Result.Finished):
-            raise RuntimeError(f"braking could not be computed: {res}")  # a box bug, not user input
-        steps = max(1, int(math.ceil(traj.duration / DT)))
-        rows = np.array([traj.at_time(min((k + 1) * DT, traj.duration))[0] for k in range(steps)])
-        vel = np.diff(np.vstack([self.q_c, rows]), axis=0) / DT
-        vel[-1] = 0.0
-        cyc = np.arange(self.cycle + 1, self.cycle + 1 + steps)
-        meas = rows + self._pass_time(int(cyc[0]), int(cyc[-1]), "braking")
-        self.phases.append(("braking", int(cyc[0]), int(cyc[-1]), self.motion_index))
-        self._append_log(CycleLog(cyc * DT, meas, vel, rows, np.tile(self.tau_ext, (steps, 1)),
-                                  np.full(steps, int(mode), dtype=np.int8)))
-        self.q_c = rows[-1].copy()
-        self._hist = np.tile(self.q_c, (3, 1))
-        self.dq[:] = 0.0
-        self.ddq[:] = 0.0
-        self.cycle = int(cyc[-1])
-        self._apply_lab_events(self.cycle)  # lab changes during braking take effect at rest
-        self.self_collision.reset()
-        if self.contacts is not None:
-            self.contacts.reset()
-        return steps
-
-    # ------------------------------------------------------------------ recovery
-    def automatic_error_recovery(self) -> None:
-        """Clear the errors and return to Idle, moving every joint slightly (as the real
-        routine does): at most ``box.recovery_max_offset_rad`` per joint, within the
-        position limits, to a configuration clear of self-collision on the box's model."""
-        self._refresh_mode()
-        if self.mode == RobotMode.MOVE:
-            raise CommandRejected("automatic error recovery during a motion", self.mode.name, self.errors)
-        if self.mode == RobotMode.USER_STOPPED:
-            raise CommandRejected("automatic error recovery while the user stop is pressed", self.mode.name,
-                                  self.errors)
-        if not self.errors and self.mode == RobotMode.IDLE:
-            self.log("automatic error recovery: nothing to recover")
-            return
-        lim = self.limits
-        cap = self.cfg.recovery_max_offset_rad
-        start = self.q_c.copy()
-        best, best_d = start, -np.inf
-        for _ in range(20):
-            delta = self.rng.uniform(-cap, cap, size=7)
-            target = np.clip(start + delta, lim.q_min + 1e-4, lim.q_max - 1e-4)
-            d, _ = self.self_collision.min_distance(target)
-            if d > best_d:
-                best, best_d = target, d
-            if d > 0:
-                break
-        self.mode = RobotMode.AUTOMATIC_ERROR_RECOVERY
-        self.log(f"AutomaticErrorRecovery: clearing {self.errors}, moving joints by up to "
-                 f"{np.abs(best - start).max():.4f} rad")
-        steps = max(2, int(round(self.cfg.recovery_duration_s / DT)))
-        s = np.arange(1, steps + 1) / steps
-        blend = s ** 3 * (10 - 15 * s + 6 * s * s)  # quintic: rest to rest
-        rows = start + blend[:, None] * (best - start)
-        vel = np.diff(np.vstack([start, rows]), axis=0) / DT
-        vel[-1] = 0.0
-        cyc = np.arange(self.cycle + 1, self.cycle + 1 + steps)
-        meas = rows + self._pass_time(int(cyc[0]), int(cyc[-1]), "recovery")
-        self.phases.append(("recovery", int(cyc[0]), int(cyc[-1]), self.motion_index))
-        self._append_log(CycleLog(cyc * DT, meas, vel, rows, np.zeros((steps, 7)),
-                                  np.full(steps, int(RobotMode.AUTOMATIC_ERROR_RECOVERY), dtype=np.int8)))
-        self.cycle = int(cyc[-1])
-        self.q_c = rows[-1].copy()
-        self._hist = np.tile(self.q_c, (3, 1))
-        self.errors = NO_ERRORS
-        self.tau_ext = np.zeros(7)
-        self.mode = RobotMode.IDLE
-        self.log("Idle: recovered")
-        self._settle_user_stop()
 
 
 def _trailing_true(mask: np.ndarray, carry: int) -> int:

@@ -21,6 +21,9 @@ from sim.box_records import DT
 MOTION_KINDS = ("reflex", "lost_commands", "external_force")
 
 
+_NO_ROWS = np.zeros((0, 7))  # what _pass_time(rows=False) returns
+
+
 @dataclass
 class ScheduledFault:
     spec: FaultConfig
@@ -88,12 +91,13 @@ class FaultSchedule:
         self._log_at(cycle, f"fault #{f.index} {f.spec.kind}: {detail}{late}")
         self.fired.append(FiredFault(f.index, f.spec.kind, f.due * DT, cycle * DT, detail))
 
-    def _pass_time(self, first: int, last: int, phase: str) -> np.ndarray:
+    def _pass_time(self, first: int, last: int, phase: str, rows: bool = True) -> np.ndarray:
         """Act on the faults due in cycles ``first``..``last`` while no motion runs (``phase``:
         idle, braking or recovery). Joint offsets apply at their cycle; a user stop is pressed
         there; the motion kinds (``MOTION_KINDS``) are deferred to the next motion's first
-        command. Returns the joint offset of each of those cycles, (last - first + 1, 7)."""
-        rows = np.tile(self.offset, (max(last - first + 1, 0), 1))
+        command. Returns the joint offset of each of those cycles, (last - first + 1, 7) (with
+        ``rows=False``, for idle time, an empty array: nobody needs them)."""
+        out = np.tile(self.offset, (max(last - first + 1, 0), 1)) if rows else _NO_ROWS
         for f in self.faults:
             if f.done or f.deferred or f.cycle < 0 or f.cycle > last:
                 continue
@@ -101,7 +105,8 @@ class FaultSchedule:
             k = f.spec.kind
             if k == "joint_offset":
                 self.offset[f.spec.joint - 1] += f.spec.offset_rad
-                rows[at - first:, f.spec.joint - 1] += f.spec.offset_rad
+                if rows:
+                    out[at - first:, f.spec.joint - 1] += f.spec.offset_rad
                 self._fire(f, at, f"joint {f.spec.joint} offset {f.spec.offset_rad:+.4f} rad (during {phase})")
             elif k == "user_stop":
                 until = at + int(round(f.spec.duration_s / DT))
@@ -112,7 +117,7 @@ class FaultSchedule:
                 f.deferred = True
                 self._log_at(at, f"fault #{f.index} {k} due during {phase}: no motion is running, it acts at "
                                  f"the first command of the next motion")
-        return rows
+        return out
 
     def _settle_user_stop(self) -> None:
         """After a non-motion phase: a user stop pressed in it holds the arm until released."""

@@ -166,6 +166,7 @@ class SelfCollisionModel:
         self._radii = np.array([c.radius for c in caps])
         self._pair_list = [(int(i), int(j)) for i, j in self.pairs]
         self._rsum = [float(caps[i].radius + caps[j].radius) for i, j in self._pair_list]
+        self._rsum_arr = np.array(self._rsum)
         self._weights = self._lever_weights()  # (7, P)
         self.last_pair_names = ("", "")  # capsules of the last collision found
         self.reset()
@@ -235,6 +236,33 @@ class SelfCollisionModel:
         return float(d[k]), self.capsules[i].name, self.capsules[j].name
 
     # -- streaming check ---------------------------------------------------------------
+    def _first_collision_one(self, q: np.ndarray) -> tuple[int, float, tuple[int, int]]:
+        """``first_collision`` for one row (the FCI server's 1 kHz tick), vectorised over the
+        pairs: the same pairs are checked exactly (those whose proven clearance the motion
+        since the last cycle may have used up), with the same outcome."""
+        closed = np.abs(q - (q if self._prev_q is None else self._prev_q)) @ self._weights  # (P,)
+        due = (self._slack <= 0.0) | (closed >= self._slack)
+        if due.any():
+            idx = np.flatnonzero(due)
+            ends = self._world_ends(forward_kinematics(q))
+            i, j = self.pairs[idx, 0], self.pairs[idx, 1]
+            d = segment_distances(ends[i, 0], ends[i, 1], ends[j, 0], ends[j, 1]) - self._rsum_arr[idx]
+            hit = np.flatnonzero(d <= 0.0)
+            if len(hit):
+                k = int(idx[hit[0]])
+                ci, cj = self._pair_list[k]
+                self.last_pair_names = (self.capsules[ci].name, self.capsules[cj].name)
+                found = (0, float(d[hit[0]]), (self.capsules[ci].link, self.capsules[cj].link))
+                self.reset()
+                return found
+            slack = np.maximum(self._slack - closed, 0.0)
+            slack[idx] = d
+            self._slack = slack
+        else:
+            self._slack = np.maximum(self._slack - closed, 0.0)
+        self._prev_q = q.copy()
+        return -1, float("nan"), (-1, -1)
+
     def first_collision(self, q_rows: np.ndarray) -> tuple[int, float, tuple[int, int]]:
         """Scan configurations row by row (one per cycle) and return the first colliding row.
 
@@ -249,6 +277,8 @@ class SelfCollisionModel:
         self.last_pair_names = ("", "")
         if n == 0:
             return -1, float("nan"), (-1, -1)
+        if n == 1:
+            return self._first_collision_one(q_rows[0])
         prev = q_rows[:1] if self._prev_q is None else self._prev_q[None]
         dq = np.abs(np.diff(np.vstack([prev, q_rows]), axis=0))  # (n, 7)
         # (P, n): bound on how far each pair can have closed since the chunk start

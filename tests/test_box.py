@@ -14,6 +14,7 @@ from drivers.errors import CommandRejected, MotionAborted, RecoveryFailed, UserS
 from drivers.robot_model import JointLimits, limits_for
 from hil.planning.timing import time_path, time_segment
 from sim.box import DT, ControllerBox
+from sim.box_records import CycleLog, CycleRing
 from sim.backends import box_for
 from sim.backends import sim_arm
 
@@ -457,3 +458,27 @@ def test_block_evaluation_equals_one_command_at_a_time_with_faults_anywhere_in_a
     assert after.sum() > 400 and before.sum() > 100
     assert np.allclose(q.q[after, 3] - q.q_c[after, 3], 0.001)  # the offset during braking is in the log
     assert np.allclose(q.q[before, 3] - q.q_c[before, 3], 0.0)
+
+
+def test_cycle_ring_keeps_the_newest_rows_in_order():
+    """The box's log tail (a ring of fixed arrays) holds exactly what concatenating every part
+    and keeping the last rows would: parts of 1 row (the FCI tick), several, and more than
+    the ring at once, across many wraps."""
+    rng = np.random.default_rng(3)
+    ring = CycleRing(50)
+    parts: list[CycleLog] = []
+    t = 0
+    for n in [1] * 130 + [7, 49, 50, 51, 3, 120, 1, 1, 64, 0, 2] + [1] * 40:
+        times = np.arange(t, t + n, dtype=float)
+        t += n
+        part = CycleLog(times, rng.normal(size=(n, 7)), rng.normal(size=(n, 7)), rng.normal(size=(n, 7)),
+                        rng.normal(size=(n, 7)), rng.integers(0, 5, size=n).astype(np.int8))
+        parts.append(part)
+        ring.append(part)
+        want = CycleLog.concat(parts).tail(50)
+        got = ring.log()
+        for f in ("time_s", "q", "dq", "q_c", "tau_ext", "mode"):
+            np.testing.assert_array_equal(getattr(got, f), getattr(want, f), err_msg=f"after {t} rows: {f}")
+    assert len(ring.log()) == 50
+    with pytest.raises(ValueError, match="ring size 0"):
+        CycleRing(0)

@@ -48,6 +48,9 @@ def arm(server):
 
     a = franka_arm(scenario(server.host))
     yield a
+    # one test's reflex must not fail the next ones on this module's shared box: leave it Idle
+    if a.read_state().robot_mode.name != "IDLE":
+        a.automatic_error_recovery()
     a.close()
     del a
     gc.collect()  # the connection closes before the next test connects

@@ -11,7 +11,9 @@ from typing import Any, Optional, Sequence
 
 from drivers.config import ConfigError, load_scenario
 from sim import fci_protocol as fp
+from sim.fci import realtime
 from sim.fci.common import LOG
+from sim.fci.probe import CHECK_NOT_READY, CHECK_READY, probe
 from sim.fci.server import FciServer
 
 #: Exit codes of main().
@@ -23,7 +25,12 @@ def _parser() -> argparse.ArgumentParser:
         prog="python -m sim.fci_server",
         description="Serve the emulated Franka controller box over the FCI protocol (version "
                     f"{fp.VERSION}) so pylibfranka can drive the simulated arm.")
-    p.add_argument("--config", required=True, help="scenario TOML file")
+    p.add_argument("--config", default=None, help="scenario TOML file (required to serve)")
+    p.add_argument("--check", metavar="HOST", default=None,
+                   help="do not serve: perform the FCI client's handshake against HOST and exit 0 once a robot "
+                        "state has arrived, 1 otherwise (the reason on stderr)")
+    p.add_argument("--timeout", type=float, default=5.0,
+                   help="with --check: s the whole check may take (default 5)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key (TOML value), repeatable, e.g. --set 'faults=[]'")
     p.add_argument("--host", default=None,
@@ -49,9 +56,28 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check(host: str, timeout_s: float, port: Optional[int]) -> int:
+    """``--check HOST``: the probe's verdict on stdout (ready) or stderr (not ready)."""
+    if not timeout_s > 0:
+        print(f"fci_server --check: --timeout {timeout_s}: must be > 0 s", file=sys.stderr)
+        return EXIT_CONFIG
+    res = probe(host, timeout_s, fp.COMMAND_PORT if port is None else port)
+    if res.ok:
+        print(f"{res.message} ({res.elapsed_s * 1e3:.0f} ms)", flush=True)
+        return CHECK_READY
+    print(f"fci_server --check: not ready: {res.message} ({res.elapsed_s:.2f} s)", file=sys.stderr)
+    return CHECK_NOT_READY
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Run the server until SIGINT/SIGTERM. Returns 0, 2 (bad config) or 3 (cannot bind)."""
-    args = _parser().parse_args(argv)
+    """Run the server until SIGINT/SIGTERM. Returns 0, 2 (bad config) or 3 (cannot bind);
+    with ``--check HOST``, 0 (a state arrived) or 1 (not ready)."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.check is not None:
+        return _check(args.check, args.timeout, args.port)
+    if args.config is None:
+        parser.error("--config is required to serve (or give --check HOST)")
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(levelname).1s %(message)s"))
     LOG.addHandler(handler)
@@ -93,6 +119,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         f"cycles, min success rate {scenario.box.min_success_rate}, max command lag "
                         f"{server.max_command_lag}, command window {server.command_window_s * 1e3:g} ms, "
                         f"{len(scenario.faults)} scheduled fault(s)")
+            server.info("scheduling: " + realtime.set_up(em.realtime, em.rt_priority, em.cpu))
+            realtime.quiet_gc()  # the loop collects between motions itself (FciServer.serve)
             line = server.ready_line()
             server.info(line)
             print(line, flush=True)

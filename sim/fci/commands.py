@@ -26,7 +26,8 @@ else:
 
 @dataclass
 class _Settings:
-    """Values the client set (stored; the box itself uses only the collision behaviour)."""
+    """Values the client set (stored; the box uses the collision behaviour and the joint
+    stiffness K_theta; the server sets K_theta from ``box.joint_stiffness_nm_per_rad``)."""
 
     K_theta: tuple[float, ...] = (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0)  # Nm/rad
     K_x: tuple[float, ...] = (3000.0, 3000.0, 3000.0, 300.0, 300.0, 300.0)  # N/m, Nm/rad
@@ -176,10 +177,15 @@ class _CommandHandlers(ServerParts):
         st = self.settings
         problem = None
         if isinstance(req, fp.SetJointImpedanceRequest):
-            if all(math.isfinite(v) and v >= 0 for v in req.K_theta):
+            try:
+                self.box.set_joint_impedance(req.K_theta)  # the arm's compliance in contact
                 st.K_theta = tuple(req.K_theta)
-            else:
-                problem = f"K_theta {list(req.K_theta)} must be finite and >= 0 Nm/rad"
+            except ValueError:
+                problem = f"K_theta {list(req.K_theta)} must be 7 finite values > 0 Nm/rad"
+            except CommandRejected as exc:  # the box in Move without a motion here: not expected
+                self.warn(f"SetJointImpedance rejected: {exc}")
+                self._send_tcp(fp.pack_response(cmd, hdr.command_id, fp.GetterSetterStatus.COMMAND_NOT_POSSIBLE_REJECTED))
+                return
         elif isinstance(req, fp.SetCartesianImpedanceRequest):
             if all(math.isfinite(v) and v >= 0 for v in req.K_x):
                 st.K_x = tuple(req.K_x)

@@ -1,11 +1,15 @@
 """What the FCI server's parts share: its logger (``sim.fci_server``), the defaults of its
-command line and ``[emulator]`` keys, its timing and connection constants, two socket helpers."""
+command line and ``[emulator]`` keys, its timing and connection constants, its socket helpers."""
 
 from __future__ import annotations
 
 import ipaddress
 import logging
 import socket
+import struct
+import sys
+import time
+from typing import Optional
 
 from drivers.config import EmulatorConfig
 
@@ -57,3 +61,37 @@ def _close_quietly(sock: socket.socket) -> None:
         sock.close()
     except OSError:
         pass
+
+
+#: Linux's SO_TIMESTAMPNS (the old, 64-bit-time value; Python's socket module does not name it).
+_SO_TIMESTAMPNS = 35
+_STAMP = struct.Struct("qq")  # struct timespec: s, ns (CLOCK_REALTIME)
+_ANCILLARY_BYTES = socket.CMSG_SPACE(_STAMP.size) if hasattr(socket, "CMSG_SPACE") else 0
+
+
+def _stamp_arrivals(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp each datagram's arrival on ``sock`` (Linux); False where it
+    cannot, and the reader then takes the time it reads a datagram."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def _recv_stamped(sock: socket.socket, stamped: bool) -> tuple[bytes, tuple, float]:
+    """One datagram from non-blocking ``sock``: (data, sender, arrival time.time() s). The
+    arrival is the kernel's stamp when ``stamped`` (``_stamp_arrivals``), else now. Raises
+    BlockingIOError when none is waiting."""
+    if not stamped:
+        data, addr = sock.recvfrom(4096)
+        return data, addr, time.time()
+    data, ancillary, _flags, addr = sock.recvmsg(4096, _ANCILLARY_BYTES)
+    arrival: Optional[float] = None
+    for level, kind, raw in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= _STAMP.size:
+            sec, nsec = _STAMP.unpack_from(raw)
+            arrival = sec + nsec * 1e-9
+    return data, addr, time.time() if arrival is None else arrival

@@ -142,6 +142,17 @@ class _Kinematics:
         return (pin.getFrameJacobian(self.model, self.data, self.ee, rf).copy(),
                 pin.getFrameJacobian(self.model, self.data, self.k, rf).copy())
 
+    def poses_and_jacobians(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(O_T_EE, O_T_K, J_EE, J_K) at q (rad) from one pass of the kinematics (what
+        ``poses`` and ``jacobians`` give, for the 1 kHz state)."""
+        pin = self.pin
+        pin.computeJointJacobians(self.model, self.data, q)
+        pin.updateFramePlacements(self.model, self.data)
+        rf = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        return (self.data.oMf[self.ee].homogeneous.copy(), self.data.oMf[self.k].homogeneous.copy(),
+                pin.getFrameJacobian(self.model, self.data, self.ee, rf),
+                pin.getFrameJacobian(self.model, self.data, self.k, rf))
+
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """Gravity torque (Nm) of arm and holder at q (rad), gravity -9.81 m/s^2 along O's z."""
         return np.array(self.pin.computeGeneralizedGravity(self.model, self.data, q))

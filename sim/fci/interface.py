@@ -56,12 +56,15 @@ class ServerParts:
     _serial: int
     # the motion and the stream
     motion: Optional[_Motion]
+    _ended: Optional[tuple]
     _latest_cmd: Optional[fp.RobotCommand]
     _last_used_cmd_id: int
     _last_state_id: int
     _last_state_bytes: Optional[bytes]
     _last_state_sent: float
     _state_time: float
+    _state_wall: float
+    _udp_stamped: bool
     _deferred: list[tuple[int, bytes]]
     _anchor: float
     _stop: bool

@@ -81,6 +81,9 @@ class _MotionTicks(ServerParts):
                 self._latest_cmd = None
         self._relay_box_events()
         self._send_state()
+        if self._ended is not None:  # after the state: the summary's statistics take milliseconds
+            self._report_motion(*self._ended)
+            self._ended = None
 
     def _tick_failed(self, exc: Exception) -> None:
         """An exception inside a tick (a bug): log it, end a motion safely, keep serving."""
@@ -173,15 +176,20 @@ class _MotionTicks(ServerParts):
         m = self.motion
         assert m is not None
         status = _OUTCOME_STATUS.get(out.status, fp.MoveStatus.ABORTED)
-        d = np.array(m.answer_delays) * 1e3
-        answers = (f"; client answered in median {np.median(d):.2f} ms, p99 {np.percentile(d, 99):.2f} ms, "
-                   f"max {d.max():.2f} ms" if len(d) else "")
-        self.info(f"motion {self.box.motion_index} ended {out.status} -> Move status {status.name}: "
-                  f"{m.ticks} ticks, {m.missing} missing commands (longest run {m.max_missing_run}){answers}"
-                  + (f"; {out.detail}" if out.detail else ""))
+        self._ended = (m, out, status, self.box.motion_index)  # logged once this tick's state is out
         self._send_move_final(out, status)
         if self._lab is not None:
             self._lab.set_joint_positions(self.box.q)
+
+    def _report_motion(self, m: _Motion, out: MotionOutcome, status: fp.MoveStatus, index: int) -> None:
+        """The log line of an ended motion: its ticks, missing commands and the client's
+        answer times."""
+        d = np.array(m.answer_delays) * 1e3
+        answers = (f"; client answered in median {np.median(d):.2f} ms, p99 {np.percentile(d, 99):.2f} ms, "
+                   f"max {d.max():.2f} ms" if len(d) else "")
+        self.info(f"motion {index} ended {out.status} -> Move status {status.name}: "
+                  f"{m.ticks} ticks, {m.missing} missing commands (longest run {m.max_missing_run}){answers}"
+                  + (f"; {out.detail}" if out.detail else ""))
 
     def _send_move_final(self, out: MotionOutcome, status: fp.MoveStatus) -> None:
         m = self.motion

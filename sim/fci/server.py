@@ -19,12 +19,17 @@ from sim.backends import box_for, lab_for
 from sim.fci.commands import _CommandHandlers, _Settings
 from sim.fci.common import (DEFAULT_BUSY_GRACE_S, DEFAULT_COMMAND_WINDOW_S, DEFAULT_FAULT_PORT, DEFAULT_HOST,
                             DEFAULT_MAX_COMMAND_LAG, DEFAULT_PORT, HANDSHAKE_TIMEOUT_S, KEEPALIVE_S,
-                            LATE_RESTART_S, LISTEN_BACKLOG, LOG, _close_quietly, _is_loopback)
+                            LATE_RESTART_S, LISTEN_BACKLOG, LOG, _close_quietly, _is_loopback,
+                            _stamp_arrivals)
 from sim.fci.description import EndEffector, _Kinematics, franka_urdf
+from sim.fci import realtime
 from sim.fci.faults import _SideChannel
 from sim.fci.motion import _Motion, _MotionTicks
 from sim.fci.sessions import _Session, _TcpSessions
 from sim.fci.state import _StateStream
+
+#: How often the loop collects garbage while no motion runs, s (``sim.fci.realtime``).
+GC_PERIOD_S = 1.0
 
 
 class FciServer(_TcpSessions, _CommandHandlers, _MotionTicks, _StateStream, _SideChannel):
@@ -84,7 +89,7 @@ class FciServer(_TcpSessions, _CommandHandlers, _MotionTicks, _StateStream, _Sid
         self.urdf = franka_urdf(scenario)
         self.ee = EndEffector.of(scenario)
         self.kin = _Kinematics(self.urdf, self.ee)
-        self.settings = _Settings()
+        self.settings = _Settings(K_theta=tuple(float(k) for k in self.box.joint_stiffness))
         self.kin.set_frames(self.ee.F_T_NE @ self.settings.NE_T_EE, self.settings.EE_T_K)
         scenario_from_dict({})  # warm the config machinery: the first validation is slow
 
@@ -96,14 +101,18 @@ class FciServer(_TcpSessions, _CommandHandlers, _MotionTicks, _StateStream, _Sid
         self._waiting: list[_Session] = []  # sent Connect, wait for control (oldest first)
         self._serial = 0
         self.motion: Optional[_Motion] = None
+        self._ended: Optional[tuple] = None  # (motion, outcome, Move status, index) to log after the state
         self._latest_cmd: Optional[fp.RobotCommand] = None
         self._last_used_cmd_id = -1
         self._last_state_id = -1
         self._last_state_bytes: Optional[bytes] = None
         self._last_state_sent = 0.0  # time.monotonic() of the last datagram (state or keepalive)
         self._state_time = 0.0  # time.monotonic() when the state _last_state_id was sent
+        self._state_wall = 0.0  # time.time() then: a command's kernel arrival stamp is on that clock
+        self._udp_stamped = False  # the kernel stamps each command's arrival (SO_TIMESTAMPNS)
         self._deferred: list[tuple[int, bytes]] = []  # (box cycle, TCP bytes) sent when that cycle is due
         self._anchor = 0.0
+        self._next_gc = 0.0  # time.monotonic() of the next garbage collection (between motions)
         self._stop = False
         self._events_seen = 0
         self._udp_problems = 0
@@ -160,6 +169,7 @@ class FciServer(_TcpSessions, _CommandHandlers, _MotionTicks, _StateStream, _Sid
             us = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             us.bind((self.host, 0))
             us.setblocking(False)
+            self._udp_stamped = _stamp_arrivals(us)
             self._udp = us
             if self.fault_port >= 0:
                 fhost = self.host if _is_loopback(self.host) else "127.0.0.1"
@@ -227,7 +237,10 @@ class FciServer(_TcpSessions, _CommandHandlers, _MotionTicks, _StateStream, _Sid
             due = self._anchor + (self.box.cycle + 1) * DT
             timeout = min(max(due - time.monotonic(), 0.0), 0.05)
             rlist = [s.sock for s in ([self.session] if self.session else [])] + list(self._handshaking)
-            rlist += [sock for sock in (self._udp, self._fault, self._listen) if sock is not None]
+            # during a motion the tick reads the commands itself (_await_command): a command
+            # arriving between ticks wakes nobody, so the loop wakes once a cycle, not twice
+            udp = self._udp if self.motion is None else None
+            rlist += [sock for sock in (udp, self._fault, self._listen) if sock is not None]
             try:
                 readable, _, _ = select.select(rlist, [], [], timeout)
             except InterruptedError:
@@ -285,3 +298,6 @@ class FciServer(_TcpSessions, _CommandHandlers, _MotionTicks, _StateStream, _Sid
             self._send_tcp(data)
         if self._last_state_bytes is not None and now - self._last_state_sent > KEEPALIVE_S:
             self._send_udp(self._last_state_bytes)
+        if self.motion is None and now >= self._next_gc:  # between motions only: never inside the ticks of one
+            realtime.collect()
+            self._next_gc = time.monotonic() + GC_PERIOD_S

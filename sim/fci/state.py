@@ -11,6 +11,7 @@ import numpy as np
 from drivers.base import RobotMode
 from drivers.errors import ErrorFlags
 from sim import fci_protocol as fp
+from sim.fci.common import _recv_stamped
 
 if TYPE_CHECKING:  # the type checker sees the server's other parts (sim.fci.interface)
     from sim.fci.interface import ServerParts
@@ -61,9 +62,8 @@ class _StateStream(ServerParts):
         if key == self._kin_key:
             return self._kin_vals
         kin = self.kin
-        o_t_ee_d, _ = kin.poses(q_d)
-        o_t_ee, o_t_k = kin.poses(q)
-        j_ee, j_k = kin.jacobians(q)
+        o_t_ee, o_t_k, j_ee, j_k = kin.poses_and_jacobians(q)
+        o_t_ee_d = o_t_ee if np.array_equal(q, q_d) else kin.poses(q_d)[0]
         g = kin.gravity(q)
         if np.any(tau):
             wrench, *_ = np.linalg.lstsq(j_k.T, tau, rcond=1e-6)  # O_F_ext_hat_K, at K in base axes
@@ -119,6 +119,7 @@ class _StateStream(ServerParts):
         data = self._build_state()
         self._last_state_id = self.box.cycle
         self._last_state_bytes = data
+        self._state_wall = time.time()
         self._send_udp(data)
         self._state_time = self._last_state_sent
 
@@ -148,7 +149,7 @@ class _StateStream(ServerParts):
         assert self._udp is not None
         while True:
             try:
-                data, addr = self._udp.recvfrom(4096)
+                data, addr, arrived = _recv_stamped(self._udp, self._udp_stamped)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as exc:
@@ -173,4 +174,4 @@ class _StateStream(ServerParts):
             if self._latest_cmd is None or cmd.message_id >= self._latest_cmd.message_id:
                 self._latest_cmd = cmd
                 if cmd.message_id == self._last_state_id and len(self.motion.answer_delays) < 1_000_000:
-                    self.motion.answer_delays.append(time.monotonic() - self._state_time)
+                    self.motion.answer_delays.append(arrived - self._state_wall)
