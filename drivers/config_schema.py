@@ -362,6 +362,9 @@ class RunConfig:
     max_recoveries: int = _f(50, "", "reflex recoveries allowed in one run before it aborts", 0, 100000)
     user_stop_wait_s: float = _f(60.0, "s", "how long a run waits for a pressed user stop to be released before "
                                  "it stops (resumable)", 0.0, 86400.0)
+    on_detector_error: str = _f("stop", "", "a failed exposure (trigger failed or timed out, no image): stop the run "
+                                "(resumable; the way-point is exposed again) or continue (the way-point is failed)",
+                                choices=("stop", "continue"))
 
 
 @dataclass(frozen=True)
@@ -446,7 +449,8 @@ class EmulatorConfig:
 @dataclass(frozen=True)
 class DetectorConfig:
     backend: str = _f("sim", "", "X-ray detector by name (an entry point of group robotic_ct_hil.detector): sim "
-                      "(simulated flat panel at the true holder pose) or none (no images)",
+                      "(simulated flat panel at the true holder pose), ophyd (the lab's ophyd device, "
+                      "detector.ophyd_device) or none (no images)",
                       check=_detector_backend_problem)
     binning: int = _f(4, "", "n x n binning of the panel (4: 2880 -> 720 px)", 1, 16)
     photons: float = _f(20000.0, "counts", "sim: expected unattenuated counts per binned pixel (Poisson noise)",
@@ -460,6 +464,15 @@ class DetectorConfig:
     filter_al_mm: float = _f(1.0, "mm", "sim, poly: aluminium filtration added to the tube's 1 mm beryllium window",
                              0.0, 50.0)
     energy_bin_kev: float = _f(2.0, "keV", "sim, poly: width of the spectrum's energy bins", 0.1, 20.0)
+    ophyd_device: str = _f("", "", "ophyd: the lab's detector as 'package.module:name', an ophyd device or a class "
+                           "or factory that builds one (drivers/ophyd_detector.py)")
+    ophyd_prefix: str = _f("", "", "ophyd: the first argument when ophyd_device is a class or factory (an EPICS "
+                           "PV prefix, e.g. 'XRAY:'); empty: called with name only")
+    ophyd_image_key: str = _f("", "", "ophyd: the reading that holds the image (empty: the first 2-D one)")
+    ophyd_exposure: str = _f("", "", "ophyd: dotted attribute of the device's exposure-time signal, set to "
+                             "run.exposure_s in s before a trigger (e.g. cam.acquire_time; empty: not set)")
+    ophyd_timeout_s: float = _f(10.0, "s", "ophyd: how long a trigger may take before it is a detector error",
+                                0.0, 3600.0, lo_open=True)
     flats: int = _f(10, "", "flat-field images (nothing in the beam) taken at the start of imaging, "
                     "projections/flat_NNN.tif; the reconstruction divides by their mean (0: none, it then assumes "
                     "detector.photons with gain 1)", 0, 1000)

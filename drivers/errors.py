@@ -158,3 +158,9 @@ class CommunicationLost(ArmError):
 
 class RecoveryFailed(ArmError):
     """Automatic error recovery did not bring the box back to Idle."""
+
+
+class DetectorError(Exception):
+    """An X-ray detector did not deliver an image: its trigger failed or timed out, or what it
+    returned is not an image of the expected shape and type. The acquisition journals it and
+    stops or goes on as ``run.on_detector_error`` says."""

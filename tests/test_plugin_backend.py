@@ -110,5 +110,5 @@ def test_an_unknown_backend_name_is_a_clear_config_error():
     res = subprocess.run([sys.executable, "-m", "hil.cli", "config", "check", "--set", 'detector.backend="nope"'],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2, res.stdout + res.stderr
-    assert "detector.backend" in res.stderr and "'nope'" in res.stderr and "allowed: none, sim" in res.stderr, \
+    assert "detector.backend" in res.stderr and "'nope'" in res.stderr and "allowed: none, ophyd, sim" in res.stderr, \
         res.stderr

@@ -44,7 +44,7 @@ import tomli_w
 
 from drivers.base import ArmDriver, FaultProgress, FiredFault, RobotMode
 from drivers.config import Scenario
-from drivers.errors import ArmError, MotionAborted, RecoveryFailed, UserStopped
+from drivers.errors import ArmError, DetectorError, MotionAborted, RecoveryFailed, UserStopped
 from drivers.robot_model import home_rad, limits_for
 from hil.common.atomic import atomic_write_text
 from hil.planning.ik import kinematics_for
@@ -415,7 +415,11 @@ class Acquisition:
         if self.detector is not None:
             index = self._next_exposure
             reported = self.kin.cylinder_pose(st.q)
-            exp = self.detector.expose(st.time_s, reported, exposure_s, index=index)
+            try:
+                exp = self.detector.expose(st.time_s, reported, exposure_s, index=index)
+            except DetectorError as exc:
+                self._detector_failed(journal, waypoint, homing, index, st.time_s, exc)
+                return
             name = write_projection(self.run_dir, index, exp.image, dict(
                 exposure=index, waypoint=waypoint, homing=homing, time_s=exp.time_s, binning=exp.binning,
                 exposure_s=exp.exposure_s, reported_pose=reported))
@@ -427,6 +431,22 @@ class Acquisition:
         if self.pool is not None and name is not None:
             self.pool.submit(fields["exposure"], name, fields["reported_pose"])
             self._journal_calibrations(journal)
+
+    def _detector_failed(self, journal: Journal, waypoint: int, homing: bool, index: int, time_s: float,
+                         exc: DetectorError) -> None:
+        """A failed exposure: journaled, then the run stops (resumable: the way-point is not
+        done, so a resumed run exposes it again) or goes on with the way-point failed, as
+        ``run.on_detector_error`` says."""
+        policy = self.scenario.run.on_detector_error
+        journal.write("detector_error", waypoint=waypoint, homing=homing, exposure=index, time_s=time_s,
+                      error=str(exc), policy=policy, motions=self._motions)
+        where = "the homing pose" if homing else f"way-point {waypoint}"
+        self.log(f"  detector error at {where}: {exc}")
+        if policy == "stop":
+            raise RunError(f"{exc} (at {where}); run.on_detector_error = stop: the run stops here, "
+                           f"hil run --resume continues" + ("" if homing else f" and exposes way-point {waypoint} again"))
+        if not homing:
+            journal.write("failed", waypoint=waypoint, reason=f"detector: {exc}", motions=self._motions)
 
     def _journal_calibrations(self, journal: Journal, wait: bool = False) -> int:
         """Journal the calibrations the pool has finished; returns how many."""

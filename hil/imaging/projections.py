@@ -34,6 +34,7 @@ import numpy as np
 
 from drivers.config import Scenario
 from drivers.detector import ConeBeamGeometry
+from drivers.errors import DetectorError
 from hil.common.journal import _plain
 from hil.common.workers import exit_with_parent
 
@@ -292,6 +293,9 @@ def take_flats(detector, run_dir: Path, count: int, exposure_s: float, time_s: f
             exp = detector.expose_flat(time_s, exposure_s, index=k)
         except NotImplementedError as exc:
             log(f"  no flat fields: {exc}")
+            break
+        except DetectorError as exc:  # the exposures that follow meet the same detector, and its policy
+            log(f"  flat field {k} failed, no more flats taken: {exc}")
             break
         write_projection(run_dir, k, exp.image, dict(flat=True, index=k, time_s=exp.time_s, binning=exp.binning,
                                                     exposure_s=exp.exposure_s), name=flat_name(k))
