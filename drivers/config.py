@@ -568,6 +568,9 @@ def check_geometry(s: Scenario, bad: "frozenset[str] | set[str]" = frozenset()) 
         if ok(f"{key}.kind", f"{key}.cycles") and fc.kind == "lost_commands" and fc.cycles < 1:
             p.append(f"{key}.cycles = {fc.cycles}: lost_commands needs at least 1 cycle")
     p += _selection_problems(s, ok)
+    if s.detector.backend == "ophyd" and not s.detector.ophyd_device and ok("detector.backend", "detector.ophyd_device"):
+        p.append("detector.ophyd_device = '': detector.backend = 'ophyd' needs the lab's device as "
+                 "'package.module:name' (an ophyd device, or a class or factory that builds one)")
     return p
 
 

@@ -11,7 +11,12 @@ acquisitions it stops answering (Acquire stays 1, no new image), as a hung detec
 from __future__ import annotations
 
 import asyncio
+import os
+import socket
+import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 from caproto import ChannelType
@@ -54,6 +59,44 @@ class DetectorIOC(PVGroup):
         await self.data.write(image.ravel())
         await self.counter.write(self.done)
         await self.acquire.write(0)
+
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class CaDetectorIoc:
+    """The Channel Access detector IOC (tests/ca_detector_ioc.py) on loopback, on ports of its own."""
+
+    def __init__(self, tmp_path: Path, prefix: str):
+        self.prefix = prefix
+        port = _free_port()
+        self.env = dict(os.environ, EPICS_CA_SERVER_PORT=str(port), EPICS_CA_REPEATER_PORT=str(_free_port()),
+                        EPICS_CA_ADDR_LIST="127.0.0.1", EPICS_CA_AUTO_ADDR_LIST="NO")
+        self.log = tmp_path / f"ioc-{port}.log"
+        self.proc: "subprocess.Popen | None" = None
+
+    def start(self, answers: int) -> "CaDetectorIoc":
+        self.stop()
+        self.proc = subprocess.Popen([sys.executable, "-m", "tests.ca_detector_ioc", "--prefix", self.prefix,
+                                      "--answers", str(answers), "--interfaces", "127.0.0.1"],
+                                     cwd=ROOT, env=self.env, stdout=open(self.log, "w"), stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 30
+        while "Server startup complete" not in self.log.read_text():
+            assert self.proc.poll() is None and time.monotonic() < deadline, self.log.read_text()
+            time.sleep(0.1)
+        return self
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(timeout=10)
+        self.proc = None
 
 
 def main() -> None:

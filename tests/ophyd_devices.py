@@ -5,6 +5,8 @@ one that stops answering after a number of triggers. Named in a scenario as
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from ophyd.sim import SynSignal
 from ophyd.status import DeviceStatus
@@ -44,3 +46,26 @@ class StallingDetector(SynSignal):
 def stalling(prefix: str, name: str = "detector") -> StallingDetector:
     """``detector.ophyd_prefix`` carries the number of triggers it answers."""
     return StallingDetector(int(prefix), name=name)
+
+
+def scenario_file(tmp_path: Path, name: str, trajectory: str, detector: str, run: str = "") -> Path:
+    """A scenario TOML for a short test run in ``tmp_path``: the given ``[trajectory]``,
+    ``[detector]`` and extra ``[run]`` lines, one planning worker, no calibration."""
+    cfg = tmp_path / "scenario.toml"
+    cfg.write_text(f"""name = "{name}"
+seed = 3
+[trajectory]
+{trajectory}
+[planning]
+workers = 1
+cache_dir = "{tmp_path / 'cache'}"
+[run]
+output_dir = "{tmp_path / 'runs'}"
+exposure_s = 0.05
+{run}
+[detector]
+{detector}
+[calibration]
+enabled = false
+""")
+    return cfg

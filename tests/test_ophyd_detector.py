@@ -5,7 +5,6 @@ continues), and the errors for bad settings."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -14,12 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.config import scenario_from_dict
+from drivers.config import ConfigError, scenario_from_dict
 from drivers.errors import ConfigurationError, DetectorError
 from drivers.ophyd_detector import OphydDetector, ophyd_detector
 from drivers.registry import problem
 from hil.common.journal import read_journal
-from tests.ophyd_devices import SHAPE, StallingDetector, image_detector
+from tests.ca_detector_ioc import CaDetectorIoc
+from tests.ophyd_devices import SHAPE, StallingDetector, image_detector, scenario_file
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -54,8 +54,8 @@ def test_a_trigger_that_never_finishes_is_a_detector_error_within_the_timeout():
 
 
 def test_bad_settings_and_bad_images_name_the_key_and_the_value():
-    with pytest.raises(ConfigurationError, match="needs detector.ophyd_device"):
-        ophyd_detector(_scenario())
+    with pytest.raises(ConfigError, match=r"detector.ophyd_device = '': detector.backend = 'ophyd' needs"):
+        _scenario()  # refused on loading, with the key
     with pytest.raises(ConfigurationError, match=r"detector.ophyd_device = 'nomodule_xyz:det': cannot import"):
         ophyd_detector(_scenario(ophyd_device="nomodule_xyz:det"))
     with pytest.raises(ConfigurationError, match=r"has no attribute 'nothing'"):
@@ -77,29 +77,9 @@ def test_a_detector_that_stops_answering_mid_run_stops_the_run_and_resume_expose
     """hil run with the ophyd backend: the detector answers 5 triggers, then stalls. The run
     stops with the error named, the journal holds the 5 exposures and the detector_error; the
     resumed run (a detector that answers) exposes every other way-point, each exactly once."""
-    cfg = tmp_path / "scenario.toml"
-    cfg.write_text(f"""
-name = "ophydrun"
-seed = 3
-[trajectory]
-kind = "circular"
-circular_count = 12
-[planning]
-workers = 1
-cache_dir = "{tmp_path / 'cache'}"
-[run]
-output_dir = "{tmp_path / 'runs'}"
-exposure_s = 0.05
-[detector]
-backend = "ophyd"
-binning = 16
-flats = 0
-ophyd_device = "tests.ophyd_devices:stalling"
-ophyd_prefix = "5"
-ophyd_timeout_s = 0.5
-[calibration]
-enabled = false
-""")
+    cfg = scenario_file(tmp_path, "ophydrun", 'kind = "circular"\ncircular_count = 12',
+                        'backend = "ophyd"\nbinning = 16\nflats = 0\nophyd_device = "tests.ophyd_devices:stalling"\n'
+                        'ophyd_prefix = "5"\nophyd_timeout_s = 0.5')
     faults = ["--set", "faults=[]"]
     cmd = [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg)] + faults
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
@@ -128,30 +108,9 @@ enabled = false
 def test_continue_policy_marks_the_way_point_failed_and_goes_on(tmp_path):
     """run.on_detector_error = continue: the way-points whose exposure failed are failed (reason
     named), the others exposed, and the run completes (exit 0)."""
-    cfg = tmp_path / "scenario.toml"
-    cfg.write_text(f"""
-name = "ophydcont"
-seed = 3
-[trajectory]
-kind = "circular"
-circular_count = 8
-[planning]
-workers = 1
-cache_dir = "{tmp_path / 'cache'}"
-[run]
-output_dir = "{tmp_path / 'runs'}"
-exposure_s = 0.05
-on_detector_error = "continue"
-[detector]
-backend = "ophyd"
-binning = 16
-flats = 0
-ophyd_device = "tests.ophyd_devices:stalling"
-ophyd_prefix = "3"
-ophyd_timeout_s = 0.2
-[calibration]
-enabled = false
-""")
+    cfg = scenario_file(tmp_path, "ophydcont", 'kind = "circular"\ncircular_count = 8',
+                        'backend = "ophyd"\nbinning = 16\nflats = 0\nophyd_device = "tests.ophyd_devices:stalling"\n'
+                        'ophyd_prefix = "3"\nophyd_timeout_s = 0.2', run='on_detector_error = "continue"')
     res = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(cfg), "--set", "faults=[]"],
                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -163,74 +122,17 @@ enabled = false
     assert len([r for r in recs if r["type"] == "detector_error"]) == 5
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class _Ioc:
-    """The Channel Access detector IOC (tests/ca_detector_ioc.py) on loopback, on ports of its own."""
-
-    def __init__(self, tmp_path: Path, prefix: str):
-        self.prefix = prefix
-        port = _free_port()
-        self.env = dict(os.environ, EPICS_CA_SERVER_PORT=str(port), EPICS_CA_REPEATER_PORT=str(_free_port()),
-                        EPICS_CA_ADDR_LIST="127.0.0.1", EPICS_CA_AUTO_ADDR_LIST="NO")
-        self.log = tmp_path / f"ioc-{port}.log"
-        self.proc: "subprocess.Popen | None" = None
-
-    def start(self, answers: int) -> "_Ioc":
-        self.stop()
-        self.proc = subprocess.Popen([sys.executable, "-m", "tests.ca_detector_ioc", "--prefix", self.prefix,
-                                      "--answers", str(answers), "--interfaces", "127.0.0.1"],
-                                     cwd=ROOT, env=self.env, stdout=open(self.log, "w"), stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 30
-        while "Server startup complete" not in self.log.read_text():
-            assert self.proc.poll() is None and time.monotonic() < deadline, self.log.read_text()
-            time.sleep(0.1)
-        return self
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(timeout=10)
-        self.proc = None
-
-
 def test_a_channel_access_detector_that_hangs_mid_run_stops_a_spherical_run_and_resume_finishes_it(tmp_path):
     """A short spherical hil run whose detector is served over EPICS Channel Access by a caproto
     IOC on loopback: each reached way-point has one image of the IOC's shape; the IOC hangs
     after 4 acquisitions, the run stops with the error named and the journal holding what was
     done; with the IOC restarted, --resume exposes every remaining way-point exactly once."""
-    ioc = _Ioc(tmp_path, "CT1:").start(answers=4)
+    ioc = CaDetectorIoc(tmp_path, "CT1:").start(answers=4)
     try:
-        cfg = tmp_path / "scenario.toml"
-        cfg.write_text(f"""
-name = "carun"
-seed = 3
-[trajectory]
-kind = "spherical"
-n_side = 2
-[planning]
-workers = 1
-cache_dir = "{tmp_path / 'cache'}"
-[run]
-output_dir = "{tmp_path / 'runs'}"
-exposure_s = 0.05
-[detector]
-backend = "ophyd"
-binning = 16
-flats = 0
-ophyd_device = "drivers.ophyd_devices:ChannelAccessDetector"
-ophyd_prefix = "CT1:"
-ophyd_exposure = "acquire_time"
-ophyd_timeout_s = 2.0
-[calibration]
-enabled = false
-""")
+        cfg = scenario_file(tmp_path, "carun", 'kind = "spherical"\nn_side = 2',
+                            'backend = "ophyd"\nbinning = 16\nflats = 0\n'
+                            'ophyd_device = "drivers.ophyd_devices:ChannelAccessDetector"\nophyd_prefix = "CT1:"\n'
+                            'ophyd_exposure = "acquire_time"\nophyd_timeout_s = 2.0')
         cmd = [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg), "--set", "faults=[]"]
         res = subprocess.run(cmd, cwd=ROOT, env=ioc.env, capture_output=True, text=True, timeout=300)
         assert res.returncode == 1, res.stdout + res.stderr

@@ -44,6 +44,7 @@ import tomli_w
 
 from drivers.base import ArmDriver, FaultProgress, FiredFault, RobotMode
 from drivers.config import Scenario
+from drivers.detector import Exposure
 from drivers.errors import ArmError, DetectorError, MotionAborted, RecoveryFailed, UserStopped
 from drivers.robot_model import home_rad, limits_for
 from hil.common.atomic import atomic_write_text
@@ -405,13 +406,8 @@ class Acquisition:
         exposure_s = self.scenario.run.exposure_s
         self.arm.wait(exposure_s)
         self._sync_faults(journal)
+        fields = self.exposure_fields(waypoint, homing)
         st = self.arm.read_state()
-        q_cmd = self.home if homing else self.plan.q[waypoint]
-        fields = dict(waypoint=waypoint, homing=homing, use=not homing, time_s=st.time_s,
-                      q_cmd=q_cmd, q_meas=st.q, sensor_pose=self.kin.sample_pose(st.q),
-                      direction=(self.plan.directions[waypoint] if waypoint >= 0 else [np.nan] * 3),
-                      motions=self._motions)
-        name = None
         if self.detector is not None:
             index = self._next_exposure
             reported = self.kin.cylinder_pose(st.q)
@@ -420,17 +416,37 @@ class Acquisition:
             except DetectorError as exc:
                 self._detector_failed(journal, waypoint, homing, index, st.time_s, exc)
                 return
-            name = write_projection(self.run_dir, index, exp.image, dict(
-                exposure=index, waypoint=waypoint, homing=homing, time_s=exp.time_s, binning=exp.binning,
-                exposure_s=exp.exposure_s, reported_pose=reported))
-            self._next_exposure = index + 1
-            fields.update(exposure=index, image=name, reported_pose=reported)
-            if "true_pose" in exp.metadata:  # simulation only: the truth, to judge the calibration
-                fields["sim_true_pose"] = exp.metadata["true_pose"]
+            self.record_exposure(journal, fields, exp)
+            return
         journal.write("exposure", **fields)
-        if self.pool is not None and name is not None:
-            self.pool.submit(fields["exposure"], name, fields["reported_pose"])
+
+    def exposure_fields(self, waypoint: int, homing: bool) -> dict:
+        """The journal fields of an exposure taken now at ``waypoint`` (-1 with ``homing``):
+        the arm's measured and commanded joints, the sensors' sample pose, the direction."""
+        st = self.arm.read_state()
+        q_cmd = self.home if homing else self.plan.q[waypoint]
+        return dict(waypoint=waypoint, homing=homing, use=not homing, time_s=st.time_s,
+                    q_cmd=q_cmd, q_meas=st.q, sensor_pose=self.kin.sample_pose(st.q),
+                    direction=(self.plan.directions[waypoint] if waypoint >= 0 else [np.nan] * 3),
+                    motions=self._motions)
+
+    def record_exposure(self, journal: Journal, fields: dict, exp: Exposure) -> dict:
+        """Write ``exp``'s image (projections/) and journal it with ``fields``
+        (``exposure_fields``), numbered ``exp.index``; hand it to the calibration pool.
+        Returns the journal record."""
+        index, reported = exp.index, exp.reported_pose
+        name = write_projection(self.run_dir, index, exp.image, dict(
+            exposure=index, waypoint=fields["waypoint"], homing=fields["homing"], time_s=exp.time_s,
+            binning=exp.binning, exposure_s=exp.exposure_s, reported_pose=reported))
+        self._next_exposure = index + 1
+        fields = dict(fields, exposure=index, image=name, reported_pose=reported)
+        if "true_pose" in exp.metadata:  # simulation only: the truth, to judge the calibration
+            fields["sim_true_pose"] = exp.metadata["true_pose"]
+        rec = journal.write("exposure", **fields)
+        if self.pool is not None:
+            self.pool.submit(index, name, reported)
             self._journal_calibrations(journal)
+        return rec
 
     def _detector_failed(self, journal: Journal, waypoint: int, homing: bool, index: int, time_s: float,
                          exc: DetectorError) -> None:
