@@ -50,6 +50,19 @@ def load_object(spec: str, key: str = "detector.ophyd_device") -> Any:
     return obj
 
 
+def as_counts(image: Any, what: str) -> np.ndarray:
+    """``image`` as uint16 detector counts; DetectorError (naming ``what``) unless every value
+    is a finite integer in 0..65535."""
+    a = np.asarray(image)
+    if a.dtype == np.uint16:
+        return a
+    if not np.issubdtype(a.dtype, np.number) or a.size == 0 or not np.all(np.isfinite(a)) \
+            or a.min() < 0 or a.max() > 65535 or not np.array_equal(a, np.round(a)):
+        rng = f", range {a.min()}..{a.max()}" if a.size and np.issubdtype(a.dtype, np.number) else ""
+        raise DetectorError(f"{what} ({a.dtype}{rng}) is not integer counts in 0..65535")
+    return a.astype(np.uint16)
+
+
 def _attr(device: Any, dotted: str) -> Any:
     obj = device
     for part in dotted.split("."):
@@ -124,12 +137,7 @@ class OphydDetector(Detector):
         if image.shape != (g.rows, g.cols):
             raise DetectorError(f"detector {self.name!r}: {what}: image {key!r} has shape {image.shape}, the lab's "
                                 f"geometry expects ({g.rows}, {g.cols}) (lab.detector_rows/cols // detector.binning)")
-        if image.dtype != np.uint16:
-            if not np.issubdtype(image.dtype, np.number) or not np.all(np.isfinite(image)) \
-                    or image.min() < 0 or image.max() > 65535 or not np.array_equal(image, np.round(image)):
-                raise DetectorError(f"detector {self.name!r}: {what}: image {key!r} ({image.dtype}, range "
-                                    f"{image.min()}..{image.max()}) is not integer counts in 0..65535")
-            image = image.astype(np.uint16)
+        image = as_counts(image, f"detector {self.name!r}: {what}: image {key!r}")
         meta: dict[str, Any] = {"device": self.name, "image_key": key}
         for k, v in reading.items():
             if k != key and np.ndim(v.get("value")) == 0:

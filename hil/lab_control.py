@@ -45,6 +45,7 @@ from ophyd.status import DeviceStatus
 from drivers.config import Scenario, load_scenario
 from drivers.detector import ConeBeamGeometry, Exposure
 from drivers.errors import DetectorError, MotionAborted
+from drivers.ophyd_detector import as_counts
 from hil.common.journal import Journal, read_journal
 from hil.execution.acquisition import Acquisition, NoPath, RunError, recorded_waypoints
 
@@ -142,16 +143,9 @@ class ArmDevice(Device):
         acq = self.acquisition
         fields = acq.exposure_fields(wp, homing=False)
         st = acq.arm.read_state()
-        exp = Exposure(np.asarray(image, dtype=np.uint16), st.time_s, acq.scenario.detector.binning,
+        exp = Exposure(as_counts(image, f"the image read at way-point {wp}"), st.time_s, acq.scenario.detector.binning,
                        acq.scenario.run.exposure_s, acq.kin.cylinder_pose(st.q), acq._next_exposure, metadata)
         return acq.record_exposure(self.journal, fields, exp)
-
-    def exposure_waypoint(self, index: int) -> int:
-        """The way-point exposure ``index`` was taken at (-1: homing or unknown)."""
-        for r in read_journal(self.journal.path):
-            if r["type"] == "exposure" and r.get("exposure") == index:
-                return int(r["waypoint"])
-        return -1
 
     def record_detector_error(self, wp: int, exc: BaseException) -> None:
         acq = self.acquisition
@@ -264,10 +258,12 @@ def acquisition_plan(arm: ArmDevice, detector: Any, *, timeout_s: Optional[float
             while acq.pool.pending:
                 acq._journal_calibrations(arm.journal, wait=True)
             acq._journal_calibrations(arm.journal)
-            cal = arm.calibration
-            for rec in read_journal(arm.journal.path):
+            cal, records = arm.calibration, read_journal(arm.journal.path)
+            waypoint_of = {int(r["exposure"]): int(r["waypoint"]) for r in records
+                           if r["type"] == "exposure" and "exposure" in r}
+            for rec in records:
                 if rec["type"] == "calibration" and int(rec["exposure"]) not in arm.calibrations_sent:
-                    cal.put_record(rec, arm.exposure_waypoint(int(rec["exposure"])))
+                    cal.put_record(rec, waypoint_of.get(int(rec["exposure"]), -1))
                     yield from bps.create("calibration")
                     yield from bps.read(cal)
                     yield from bps.save()

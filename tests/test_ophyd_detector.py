@@ -159,3 +159,13 @@ def test_a_channel_access_detector_that_hangs_mid_run_stops_a_spherical_run_and_
         assert recs[-1]["type"] == "done"
     finally:
         ioc.stop()
+
+
+def test_images_other_than_uint16_are_taken_only_as_whole_counts_in_range():
+    from drivers.ophyd_detector import as_counts
+
+    assert as_counts(np.array([[0, 65535]], dtype=np.int32), "x").dtype == np.uint16
+    assert as_counts(np.array([[3.0, 4.0]]), "x").tolist() == [[3, 4]]
+    for bad in (np.array([[-1, 5]]), np.array([[70000]]), np.array([[1.5]]), np.array([[np.nan]])):
+        with pytest.raises(DetectorError, match=r"the image \(.*\) is not integer counts in 0..65535"):
+            as_counts(bad, "the image")
